@@ -1,0 +1,58 @@
+"""Typed dataclass configs: conversion to and from plain dicts (JSON), with helpful errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import typing
+from typing import Any, TypeVar
+
+C = TypeVar("C")
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    return dataclasses.asdict(config)
+
+
+def from_dict(cls: type[C], data: dict[str, Any], where: str = "") -> C:
+    """Build dataclass ``cls`` from ``data``; nested dataclasses and tuples are rebuilt.
+
+    An unknown key raises a KeyError that lists the close matches among the valid keys.
+    """
+    if not isinstance(data, dict):
+        raise TypeError(f"config {where or cls.__name__}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    kwargs = {}
+    for key, value in data.items():
+        path = f"{where}.{key}" if where else key
+        if key not in fields:
+            close = difflib.get_close_matches(key, list(fields), n=3, cutoff=0.5)
+            hint = f"; did you mean {', '.join(map(repr, close))}?" if close else ""
+            raise KeyError(f"unknown config key {path!r} for {cls.__name__}{hint} (valid: {', '.join(fields)})")
+        kwargs[key] = _coerce(hints[key], value, path)
+    return cls(**kwargs)
+
+
+def _coerce(hint: Any, value: Any, path: str) -> Any:
+    if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+        return from_dict(hint, value, path)
+    origin = typing.get_origin(hint)
+    if origin is tuple and isinstance(value, (list, tuple)):
+        return tuple(value)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        for arg in typing.get_args(hint):
+            if dataclasses.is_dataclass(arg) and isinstance(value, dict):
+                return from_dict(arg, value, path)
+            if typing.get_origin(arg) is tuple and isinstance(value, (list, tuple)):
+                return tuple(value)
+    return value
+
+
+def replace(config: C, **overrides: Any) -> C:
+    """dataclasses.replace with the same unknown-key error as ``from_dict``."""
+    merged = {**{f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.init}}
+    for key in overrides:
+        if key not in merged:
+            from_dict(type(config), {key: None})  # raises the helpful KeyError
+    return dataclasses.replace(config, **overrides)

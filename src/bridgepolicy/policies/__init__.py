@@ -1,0 +1,38 @@
+"""Policy heads over one shared stack. ``make_policy(head, **config)`` and ``load_policy(dir)``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from bridgepolicy.configs import from_dict
+from bridgepolicy.policies.base import Policy, PolicyConfig, load_policy, policy_types
+from bridgepolicy.policies.bridge import BridgeConfig, BridgePolicy
+from bridgepolicy.policies.diffusion import DiffusionConfig, DiffusionPolicy
+from bridgepolicy.policies.flow import FlowConfig, FlowPolicy
+from bridgepolicy.policies.regression import RegressionConfig, RegressionPolicy
+
+POLICIES: dict[str, type[Policy]] = {
+    cls.name: cls for cls in (BridgePolicy, DiffusionPolicy, FlowPolicy, RegressionPolicy)
+}
+
+
+def make_config(head: str, **overrides: Any) -> PolicyConfig:
+    """The config of ``head`` with overrides (nested configs as dicts, a U-Net preset by name)."""
+    if head not in POLICIES:
+        raise ValueError(f"unknown policy head {head!r}; expected one of {sorted(POLICIES)}")
+    return from_dict(POLICIES[head].config_class, overrides)
+
+
+def make_policy(head: str, config: PolicyConfig | None = None, **overrides: Any) -> Policy:
+    if config is None:
+        config = make_config(head, **overrides)
+    elif overrides:
+        raise TypeError("pass either a config or overrides, not both")
+    return POLICIES[head](config)
+
+
+__all__ = [
+    "POLICIES", "Policy", "PolicyConfig", "BridgeConfig", "BridgePolicy", "DiffusionConfig", "DiffusionPolicy",
+    "FlowConfig", "FlowPolicy", "RegressionConfig", "RegressionPolicy", "load_policy", "make_config",
+    "make_policy", "policy_types",
+]

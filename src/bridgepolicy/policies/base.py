@@ -1,0 +1,312 @@
+"""The policy interface shared by every head, in the LeRobot manner.
+
+A policy owns the shared stack (observation encoder, 1-D U-Net, normalizer). A head subclass only says
+how it builds its training target (``compute_loss``) and how it samples (``generate``), both in
+normalised units. Everything a user touches lives here:
+
+* ``forward(batch) -> (loss, metrics)`` for training;
+* ``predict_action_chunk(obs) -> (B, H, Da)`` in the units of the data;
+* ``select_action(obs) -> (B, Da)`` with an observation history and a queue of ``n_action_steps``;
+* ``reset()``; ``save_pretrained(dir)`` / ``from_pretrained(dir)`` (``config.json`` + ``model.safetensors``).
+
+Batch keys: ``observation.state`` (B, To, Ds), ``observation.point_cloud`` (B, To, N, C), ``action``
+(B, H, Da). For ``select_action`` the observation may also be a single step: (B, Ds) and (B, N, C).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import json
+import os
+import tempfile
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from bridgepolicy.configs import from_dict, to_dict
+from bridgepolicy.networks.encoders import EncoderConfig, ObservationEncoder
+from bridgepolicy.networks.unet import UNET_PRESETS, ConditionalUnet1D, UNetConfig
+from bridgepolicy.normalize import MinMaxNormalizer
+
+STATE, POINT_CLOUD, ACTION = "observation.state", "observation.point_cloud", "action"
+CONFIG_NAME, WEIGHTS_NAME = "config.json", "model.safetensors"
+FEW_POINTS_POLICIES = ("resample", "error")
+
+
+@dataclass
+class PolicyConfig:
+    """What every head shares: data shapes, the encoder, the U-Net. Defaults are the paper's."""
+
+    state_dim: int = 9
+    action_dim: int = 4
+    horizon: int = 8
+    n_obs_steps: int = 2
+    n_action_steps: int = 4
+    n_points: int = 512
+    point_channels: int = 3
+    # A cloud with fewer than n_points points: "resample" repeats its points cyclically up to
+    # n_points (exactly neutral for the max-pooled encoders) and warns once; "error" refuses it.
+    few_points: str = "resample"
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    unet: UNetConfig = field(default_factory=lambda: dataclasses.replace(UNET_PRESETS["cpu"]))
+
+    def __post_init__(self) -> None:
+        if isinstance(self.unet, str):
+            if self.unet not in UNET_PRESETS:
+                raise ValueError(f"unknown U-Net preset {self.unet!r}; expected one of {list(UNET_PRESETS)}")
+            self.unet = dataclasses.replace(UNET_PRESETS[self.unet])
+        if self.few_points not in FEW_POINTS_POLICIES:
+            raise ValueError(f"few_points must be one of {FEW_POINTS_POLICIES}, got {self.few_points!r}")
+        if self.n_obs_steps < 1 or self.n_action_steps < 1:
+            raise ValueError("n_obs_steps and n_action_steps must be at least 1")
+        if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
+            raise ValueError(
+                f"n_obs_steps - 1 + n_action_steps = {self.n_obs_steps - 1 + self.n_action_steps} "
+                f"exceeds horizon {self.horizon}: the executed actions must lie inside the chunk"
+            )
+
+
+_REGISTRY: dict[str, type["Policy"]] = {}
+
+
+class Policy(nn.Module):
+    """Base class: validation, normalisation, encoding, action queue and checkpoints."""
+
+    name: ClassVar[str]
+    config_class: ClassVar[type[PolicyConfig]]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "name" in cls.__dict__:
+            _REGISTRY[cls.name] = cls
+
+    def __init__(self, config: PolicyConfig, unet_input_dim: int | None = None):
+        super().__init__()
+        self.config = config
+        c = config
+        self.encoder = ObservationEncoder(c.state_dim, c.point_channels, c.n_obs_steps, c.encoder)
+        self.unet = ConditionalUnet1D(c.action_dim, self.encoder.out_dim, c.unet, input_dim=unet_input_dim)
+        self.normalizer = MinMaxNormalizer(
+            {"action": c.action_dim, "state": c.state_dim, "point_cloud": c.point_channels}
+        )
+        self._warned_few_points = False
+        self.reset()
+
+    # -- what a head implements (normalised units) ----------------------------------------------
+    def compute_loss(
+        self, action: torch.Tensor, cond: torch.Tensor, obs: dict[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """action (B, H, Da), cond (B, Dc) -> (loss, metrics)."""
+        raise NotImplementedError
+
+    def generate(
+        self, cond: torch.Tensor, obs: dict[str, torch.Tensor], generator: torch.Generator | None
+    ) -> torch.Tensor:
+        """cond (B, Dc) -> normalised action chunk (B, H, Da)."""
+        raise NotImplementedError
+
+    def on_train_step(self, step: int, total_steps: int) -> None:
+        """Called by the training loop before each step; heads with a training schedule override it."""
+
+    # -- the user-facing interface ----------------------------------------------------------------
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def fit_normalizer(self, stats: dict[str, Any]) -> None:
+        """stats: samples (or min/max rows) of ``action``, ``observation.state``, ``observation.point_cloud``."""
+        pc = torch.as_tensor(np.asarray(stats[POINT_CLOUD]), dtype=torch.float32)
+        self.normalizer.fit(
+            {
+                "action": stats[ACTION],
+                "state": stats[STATE],
+                "point_cloud": pc[..., : self.config.point_channels],
+            }
+        )
+
+    def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        obs = self._prepare_obs(batch, stacked=True)
+        B = obs["state"].shape[0]
+        c = self.config
+        action = _as_tensor(batch, ACTION, self.device)
+        _check_shape(ACTION, action, (B, c.horizon, c.action_dim), "(B, horizon, action_dim)")
+        _check_finite(ACTION, action)
+        action = self.normalizer.normalize("action", action)
+        cond = self.encoder(obs["point_cloud"], obs["state"])
+        return self.compute_loss(action, cond, obs)
+
+    @torch.no_grad()
+    def predict_action_chunk(
+        self, obs: dict[str, Any], generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """obs with stacked steps (B, To, ...) -> action chunk (B, H, Da) in the data's units."""
+        prepared = self._prepare_obs(obs, stacked=True)
+        cond = self.encoder(prepared["point_cloud"], prepared["state"])
+        chunk = self.generate(cond, prepared, generator)
+        return self.normalizer.unnormalize("action", chunk)
+
+    @torch.no_grad()
+    def select_action(self, obs: dict[str, Any], generator: torch.Generator | None = None) -> torch.Tensor:
+        """One action (B, Da) per call. Single-step observations fill a history of n_obs_steps (the first
+        is repeated until it is full, as DP3's dataset pads episode starts); stacked ones replace it."""
+        c = self.config
+        state = _as_tensor(obs, STATE, self.device)
+        if state.dim() == 2:
+            step = {STATE: state, POINT_CLOUD: _as_tensor(obs, POINT_CLOUD, self.device)}
+            if not self._obs_history:
+                self._obs_history.extend([step] * c.n_obs_steps)
+            self._obs_history.append(step)
+            stacked = {k: torch.stack([h[k] for h in self._obs_history], dim=1) for k in (STATE, POINT_CLOUD)}
+        else:
+            stacked = obs
+        if not self._action_queue:
+            chunk = self.predict_action_chunk(stacked, generator)
+            start = c.n_obs_steps - 1
+            self._action_queue.extend(chunk[:, start : start + c.n_action_steps].unbind(dim=1))
+        return self._action_queue.popleft()
+
+    def reset(self) -> None:
+        """Forget the observation history and queued actions (call at the start of each episode)."""
+        self._obs_history: collections.deque = collections.deque(maxlen=self.config.n_obs_steps)
+        self._action_queue: collections.deque = collections.deque()
+
+    def num_parameters(self, module: nn.Module | None = None) -> int:
+        return sum(p.numel() for p in (module or self).parameters())
+
+    # -- checkpoints --------------------------------------------------------------------------------
+    def save_pretrained(self, directory: str | os.PathLike) -> Path:
+        """Write config.json and model.safetensors into directory, each by an atomic rename."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        config = {"type": self.name, **to_dict(self.config)}
+        tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        _atomic_write(directory / WEIGHTS_NAME, lambda p: save_file(tensors, p, metadata={"type": self.name}))
+        _atomic_write(directory / CONFIG_NAME, lambda p: Path(p).write_text(json.dumps(config, indent=2)))
+        return directory
+
+    @classmethod
+    def from_pretrained(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> "Policy":
+        """Load a checkpoint; on the base class, the head named in config.json decides the class."""
+        directory = Path(directory)
+        cfg_path, weights_path = directory / CONFIG_NAME, directory / WEIGHTS_NAME
+        for p in (cfg_path, weights_path):
+            if not p.is_file():
+                raise FileNotFoundError(f"{directory} is not a policy checkpoint: {p.name} is missing")
+        raw = json.loads(cfg_path.read_text())
+        head = raw.pop("type", None)
+        if head not in _REGISTRY:
+            raise ValueError(f"{cfg_path}: unknown policy type {head!r}; expected one of {sorted(_REGISTRY)}")
+        target = _REGISTRY[head]
+        if cls is not Policy and target is not cls:
+            raise ValueError(
+                f"{directory} holds a {head!r} policy, not {cls.name!r}; load it with "
+                f"bridgepolicy.policies.load_policy or {target.__name__}.from_pretrained"
+            )
+        policy = target(from_dict(target.config_class, raw))
+        state = load_file(str(weights_path), device=str(map_location))
+        try:
+            policy.load_state_dict(state, strict=True)
+        except RuntimeError as e:
+            raise ValueError(f"{weights_path} does not match its config.json: {e}") from None
+        return policy.to(map_location).eval()
+
+    # -- validation ---------------------------------------------------------------------------------
+    def _prepare_obs(self, obs: dict[str, Any], stacked: bool) -> dict[str, torch.Tensor]:
+        """Check keys, shapes and values; fit the cloud to n_points; normalise. Returns
+        {"state": (B, To, Ds), "point_cloud": (B, To, n_points, point_channels)}."""
+        c = self.config
+        state = _as_tensor(obs, STATE, self.device)
+        pc = _as_tensor(obs, POINT_CLOUD, self.device)
+        To = c.n_obs_steps
+        if state.dim() != 3 or state.shape[1:] != (To, c.state_dim):
+            raise ValueError(
+                f"{STATE!r} must have shape (B, n_obs_steps={To}, state_dim={c.state_dim}), got {tuple(state.shape)}"
+            )
+        B = state.shape[0]
+        if pc.dim() != 4 or pc.shape[:2] != (B, To) or pc.shape[-1] < c.point_channels:
+            raise ValueError(
+                f"{POINT_CLOUD!r} must have shape (B={B}, n_obs_steps={To}, N, {c.point_channels} or more), "
+                f"got {tuple(pc.shape)}"
+            )
+        _check_finite(STATE, state)
+        _check_finite(POINT_CLOUD, pc)
+        pc = self._fit_point_count(pc[..., : c.point_channels])
+        return {
+            "state": self.normalizer.normalize("state", state),
+            "point_cloud": self.normalizer.normalize("point_cloud", pc),
+        }
+
+    def _fit_point_count(self, pc: torch.Tensor) -> torch.Tensor:
+        N, want = pc.shape[2], self.config.n_points
+        if N == want:
+            return pc
+        if N > want:
+            raise ValueError(
+                f"{POINT_CLOUD!r} has {N} points, more than the model's n_points={want}; "
+                f"downsample it (farthest-point sampling) to {want}"
+            )
+        if self.config.few_points == "error" or N == 0:
+            raise ValueError(f"{POINT_CLOUD!r} has {N} points, the model expects n_points={want}")
+        if not self._warned_few_points:
+            warnings.warn(
+                f"{POINT_CLOUD!r} has {N} points, fewer than n_points={want}: repeating its points to {want} "
+                f"(set few_points='error' to refuse such clouds)",
+                stacklevel=3,
+            )
+            self._warned_few_points = True
+        idx = torch.arange(want, device=pc.device) % N
+        return pc[:, :, idx]
+
+
+def load_policy(directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> Policy:
+    """Load any head's checkpoint written by ``save_pretrained``."""
+    return Policy.from_pretrained(directory, map_location)
+
+
+def policy_types() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def _as_tensor(obs: dict[str, Any], key: str, device: torch.device) -> torch.Tensor:
+    if not isinstance(obs, dict):
+        raise TypeError(f"observation must be a dict with keys {STATE!r}, {POINT_CLOUD!r}; got {type(obs).__name__}")
+    if key not in obs:
+        raise KeyError(f"missing key {key!r}; got keys {sorted(obs)}")
+    x = obs[key]
+    if isinstance(x, np.ndarray):
+        x = torch.from_numpy(x)
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{key!r} must be a torch.Tensor or numpy array, got {type(x).__name__}")
+    if not (x.dtype.is_floating_point or x.dtype in (torch.int32, torch.int64, torch.uint8)):
+        raise TypeError(f"{key!r} must hold real numbers, got dtype {x.dtype}")
+    return x.to(device=device, dtype=torch.float32)
+
+
+def _check_shape(key: str, x: torch.Tensor, want: tuple[int, ...], names: str) -> None:
+    if tuple(x.shape) != want:
+        raise ValueError(f"{key!r} must have shape {names} = {want}, got {tuple(x.shape)}")
+
+
+def _check_finite(key: str, x: torch.Tensor) -> None:
+    if not torch.isfinite(x).all():
+        bad = (~torch.isfinite(x)).sum().item()
+        raise ValueError(f"{key!r} contains {bad} NaN or inf values")
+
+
+def _atomic_write(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise

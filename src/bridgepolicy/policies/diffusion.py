@@ -1,0 +1,61 @@
+"""DP3's head: DDIM diffusion from Gaussian noise, predicting the clean sample, MSE loss.
+
+Uses the schedulers of ``diffusers``; DP3's configuration is the default.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from diffusers import DDIMScheduler
+
+from bridgepolicy.policies.base import Policy, PolicyConfig
+
+
+@dataclass
+class DiffusionConfig(PolicyConfig):
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10
+    beta_schedule: str = "squaredcos_cap_v2"
+    clip_sample: bool = True
+    prediction_type: str = "sample"
+
+
+class DiffusionPolicy(Policy):
+    name = "diffusion"
+    config_class = DiffusionConfig
+
+    def __init__(self, config: DiffusionConfig):
+        super().__init__(config)
+        self.noise_scheduler = DDIMScheduler(
+            num_train_timesteps=config.num_train_timesteps,
+            beta_schedule=config.beta_schedule,
+            clip_sample=config.clip_sample,
+            prediction_type=config.prediction_type,
+            set_alpha_to_one=True,
+            steps_offset=0,
+        )
+
+    def compute_loss(self, action, cond, obs):
+        noise = torch.randn_like(action)
+        t = torch.randint(0, self.config.num_train_timesteps, (action.shape[0],), device=action.device)
+        noisy = self.noise_scheduler.add_noise(action, noise, t)
+        pred = self.unet(noisy, t, cond)
+        target = {"sample": action, "epsilon": noise}.get(self.config.prediction_type)
+        if target is None:
+            target = self.noise_scheduler.get_velocity(action, noise, t)
+        loss = F.mse_loss(pred, target)
+        return loss, {"loss": loss.item()}
+
+    def generate(self, cond, obs, generator):
+        c = self.config
+        scheduler = copy.copy(self.noise_scheduler)  # set_timesteps mutates the scheduler
+        scheduler.set_timesteps(c.num_inference_steps)
+        x = torch.randn((cond.shape[0], c.horizon, c.action_dim), generator=generator, device=cond.device)
+        for t in scheduler.timesteps:
+            out = self.unet(x, t.to(cond.device).expand(x.shape[0]), cond)
+            x = scheduler.step(out, t, x, generator=generator).prev_sample
+        return x

@@ -1,0 +1,43 @@
+"""FlowPolicy's head: consistency flow matching from Gaussian noise, sampled in one step."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from bridgepolicy.consistency_fm import consistency_fm_loss, sample_euler
+from bridgepolicy.policies.base import Policy, PolicyConfig
+
+
+@dataclass
+class FlowConfig(PolicyConfig):
+    eps: float = 1e-2  # t ~ U(eps, 1)
+    delta: float = 1e-2
+    num_segments: int = 2
+    alpha: float = 1e-5  # weight of the velocity-consistency term
+    nfe: int = 1
+    target_grad: bool = False  # True: gradient through the r-branch, as in FlowPolicy's code
+    time_scale: float = 100.0  # t in [0, 1] is embedded as t * time_scale, like the other heads' steps
+
+
+class FlowPolicy(Policy):
+    name = "flow"
+    config_class = FlowConfig
+
+    def _velocity(self, cond: torch.Tensor):
+        return lambda x, t: self.unet(x, t * self.config.time_scale, cond)
+
+    def compute_loss(self, action, cond, obs):
+        c = self.config
+        B = action.shape[0]
+        t = torch.rand(B, device=action.device) * (1 - c.eps) + c.eps
+        loss = consistency_fm_loss(
+            self._velocity(cond), action, torch.randn_like(action), t, c.delta, c.num_segments, c.alpha, c.target_grad
+        )
+        return loss, {"loss": loss.item()}
+
+    def generate(self, cond, obs, generator):
+        c = self.config
+        noise = torch.randn((cond.shape[0], c.horizon, c.action_dim), generator=generator, device=cond.device)
+        return sample_euler(self._velocity(cond), noise, c.nfe)

@@ -1,0 +1,88 @@
+"""A short training run on the synthetic two-mode problem: the first job to run on a new machine.
+
+It trains one head for a few hundred steps on two cores, measures whether its samples cover both
+modes, saves the policy, loads it back and checks that the reloaded copy predicts the same actions.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from bridgepolicy.data.synthetic import TwoModeProblem
+from bridgepolicy.policies import Policy, load_policy, make_policy
+from bridgepolicy.training import fit
+
+
+def tiny_overrides(problem: TwoModeProblem, head: str) -> dict[str, Any]:
+    """A model small enough to learn the synthetic problem in seconds on a CPU."""
+    o: dict[str, Any] = dict(
+        state_dim=problem.state_dim,
+        action_dim=problem.action_dim,
+        horizon=problem.horizon,
+        n_obs_steps=problem.n_obs_steps,
+        n_points=problem.n_points,
+        unet=dict(down_dims=[32, 64], step_embed_dim=32),
+        encoder=dict(point_hidden=[32, 32], point_out=32, state_out=32),
+    )
+    if head == "bridge":
+        o["aligner"] = dict(point_hidden=[32])
+    return o
+
+
+def train_two_modes(
+    head: str,
+    steps: int = 300,
+    seed: int = 0,
+    lr: float = 1e-3,
+    batch_size: int = 256,
+    problem: TwoModeProblem | None = None,
+    **overrides: Any,
+) -> tuple[Policy, list[dict[str, float]]]:
+    problem = problem or TwoModeProblem()
+    torch.manual_seed(seed)
+    policy = make_policy(head, **{**tiny_overrides(problem, head), **overrides})
+    gen = torch.Generator().manual_seed(seed)
+    policy.fit_normalizer(problem.batch(4096, gen))
+    history = fit(policy, lambda: problem.batch(batch_size, gen), steps, lr=lr, warmup_steps=50)
+    return policy, history
+
+
+def mode_coverage(
+    policy: Policy, problem: TwoModeProblem | None = None, n_obs: int = 64, per_obs: int = 16, seed: int = 1
+) -> dict[str, float]:
+    """Sample per_obs chunks for each of n_obs held-out observations and measure the modes they hit."""
+    problem = problem or TwoModeProblem()
+    obs = problem.observations(n_obs, torch.Generator().manual_seed(seed))
+    obs = {k: v.repeat_interleave(per_obs, 0) for k, v in obs.items()}
+    chunks = policy.predict_action_chunk(obs, torch.Generator().manual_seed(seed + 1))
+    return problem.mode_statistics(chunks, obs["observation.state"])
+
+
+def run_smoke(head: str = "bridge", steps: int = 300, out: str | Path = "outputs/smoke", seed: int = 0) -> dict:
+    torch.set_num_threads(min(torch.get_num_threads(), 2))
+    problem = TwoModeProblem()
+    t0 = time.perf_counter()
+    policy, history = train_two_modes(head, steps, seed, problem=problem)
+    train_s = time.perf_counter() - t0
+    stats = mode_coverage(policy, problem)
+    out = Path(out) / head
+    policy.save_pretrained(out)
+    reloaded = load_policy(out)
+    obs = problem.observations(8, torch.Generator().manual_seed(7))
+    same = torch.equal(
+        policy.predict_action_chunk(obs, torch.Generator().manual_seed(3)),
+        reloaded.predict_action_chunk(obs, torch.Generator().manual_seed(3)),
+    )
+    return {
+        "head": head,
+        "steps": steps,
+        "train_seconds": round(train_s, 1),
+        "final_loss": round(history[-1]["loss"], 4),
+        **{k: round(v, 3) for k, v in stats.items()},
+        "checkpoint": str(out),
+        "reload_identical": same,
+    }
