@@ -1,0 +1,39 @@
+import pytest
+import torch
+
+from bridgepolicy.policies import make_policy
+
+HEADS = ["bridge", "diffusion", "flow", "regression"]
+
+# A small stack for fast tests; the shapes of the real ones (9-dim state, 4-dim action, 2 obs steps).
+SMALL = dict(
+    n_points=64,
+    unet=dict(down_dims=[16, 32], step_embed_dim=16),
+    encoder=dict(point_hidden=[16, 16], point_out=16, state_out=16),
+)
+
+
+def make_batch(B=4, To=2, N=64, Ds=9, Da=4, H=8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "observation.state": torch.randn(B, To, Ds, generator=g),
+        "observation.point_cloud": torch.randn(B, To, N, 3, generator=g),
+        "action": torch.randn(B, H, Da, generator=g),
+    }
+
+
+@pytest.fixture(autouse=True)
+def _two_threads():
+    torch.set_num_threads(2)
+
+
+@pytest.fixture
+def batch():
+    return make_batch()
+
+
+def small_policy(head, **overrides):
+    torch.manual_seed(0)
+    p = make_policy(head, **{**SMALL, **overrides})
+    p.fit_normalizer(make_batch(B=32, seed=123))
+    return p
