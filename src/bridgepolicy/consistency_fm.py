@@ -7,8 +7,9 @@ times t and r = min(t + delta, 1):
 
     L = |f_t - f_r|^2 + alpha * 1[end - t > 1.01 delta] |v_t - v_r|^2.
 
-When r has passed the segment end, f_r is the known point of the straight path at the end.
-The r-branch is computed without gradient (Consistency-FM's stop-gradient target); the original
+As in FlowPolicy, the only anchor to the data is at r = 1 (``boundary``), where f_r is the known point
+of the straight path; elsewhere f_r is the network's own extrapolation, also when r has crossed into the
+next segment. The r-branch is computed without gradient (Consistency-FM's stop-gradient target); the original
 FlowPolicy code lets it carry gradient, which ``target_grad=True`` reproduces.
 """
 
@@ -31,6 +32,7 @@ def consistency_fm_loss(
     num_segments: int = 2,
     alpha: float = 1e-5,
     target_grad: bool = False,
+    boundary: float = 1.0,
 ) -> Tensor:
     """x1: data (B, ...); noise: x_0 (B, ...); t: (B,) in [eps, 1]; v_fn(x, t) -> velocity (B, ...)."""
     view = (-1,) + (1,) * (x1.dim() - 1)
@@ -45,8 +47,9 @@ def consistency_fm_loss(
     with torch.set_grad_enabled(target_grad and torch.is_grad_enabled()):
         v_r = v_fn(x_r, r)
     f_t = x_t + (ee - tt) * v_t
-    f_r = torch.where(rr < ee, x_r + (ee - rr) * v_r, x_end)
-    mask = ((end - t) > 1.01 * delta).to(x1.dtype).view(view)
+    inside = rr < boundary
+    f_r = torch.where(inside, x_r + (ee - rr) * v_r, x_end)
+    mask = (((end - t) > 1.01 * delta) & (r < boundary)).to(x1.dtype).view(view)
     per_elem = (f_t - f_r) ** 2 + alpha * mask * (v_t - v_r) ** 2
     return per_elem.mean()
 
