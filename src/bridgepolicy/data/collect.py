@@ -1,0 +1,128 @@
+"""Expert demonstrations from MetaWorld's scripted policies, kept only when they succeed."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bridgepolicy.data.dataset import write_dataset
+from bridgepolicy.envs.metaworld import MetaWorldConfig, MetaWorldPointCloudEnv, expert_policy
+
+
+@dataclass
+class CollectConfig:
+    episodes: int = 10
+    seed: int = 0  # episode k tries seeds seed, seed + 1, ... in order; seeds are never reused
+    max_attempts: int | None = None  # default: 3 x episodes
+    steps_after_success: int = 0  # keep recording this many steps after the first success
+    save_image: bool = False  # also store data/img (costs an RGB render per step)
+    save_depth: bool = False
+    env: MetaWorldConfig = field(default_factory=MetaWorldConfig)
+
+
+@dataclass
+class CollectReport:
+    kept_seeds: list[int]
+    dropped_seeds: list[int]
+    episode_lengths: list[int]
+    seconds: float
+
+    def summary(self) -> str:
+        n = len(self.kept_seeds)
+        mean_len = np.mean(self.episode_lengths) if self.episode_lengths else 0
+        dropped = f", dropped {len(self.dropped_seeds)} failed (seeds {self.dropped_seeds})" if self.dropped_seeds else ""
+        return (
+            f"kept {n} successful episodes (mean length {mean_len:.0f} steps){dropped} "
+            f"in {self.seconds:.1f} s ({self.seconds / max(n + len(self.dropped_seeds), 1):.2f} s per attempt)"
+        )
+
+
+def run_expert_episode(env: MetaWorldPointCloudEnv, seed: int, steps_after_success: int = 0) -> tuple[dict, bool]:
+    """One expert rollout from ``reset(seed)``: arrays of the observations seen and actions taken."""
+    policy = expert_policy(env.config.task)
+    obs, _ = env.reset(seed=seed)
+    frames: dict[str, list] = {"point_cloud": [], "state": [], "action": []}
+    extra = [k for k in ("image", "depth") if k in obs]
+    for k in extra:
+        frames["img" if k == "image" else k] = []
+    success_at = None
+    while True:
+        with warnings.catch_warnings():
+            # MetaWorld's experts warn on every step that their gains saturate; the env clips, as they say.
+            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
+            action = np.clip(policy.get_action(env.raw_obs), -1.0, 1.0).astype(np.float32)
+        frames["point_cloud"].append(obs["point_cloud"])
+        frames["state"].append(obs["agent_pos"])
+        frames["action"].append(action)
+        for k in extra:
+            frames["img" if k == "image" else k].append(obs[k])
+        obs, _, _, truncated, info = env.step(action)
+        if info["success"] and success_at is None:
+            success_at = len(frames["action"])
+        if truncated or (success_at is not None and len(frames["action"]) >= success_at + steps_after_success):
+            break
+    return {k: np.stack(v) for k, v in frames.items()}, success_at is not None
+
+
+def collect(config: CollectConfig, out: str | Path | None = None, overwrite: bool = False, progress: bool = True):
+    """Collect ``config.episodes`` successful expert episodes; write them to ``out`` if given.
+
+    Returns (episodes, report). Raises RuntimeError if the attempts run out first.
+    """
+    from tqdm import tqdm
+
+    env_cfg = dataclasses.replace(config.env, render_image=config.save_image, render_depth=config.save_depth)
+    env = MetaWorldPointCloudEnv(env_cfg)
+    max_attempts = config.max_attempts or 3 * config.episodes
+    kept, dropped, episodes = [], [], []
+    t0 = time.perf_counter()
+    bar = tqdm(total=config.episodes, desc=f"collect {env_cfg.task}", unit="ep", disable=not progress)
+    try:
+        seed = config.seed
+        while len(episodes) < config.episodes:
+            if len(kept) + len(dropped) >= max_attempts:
+                raise RuntimeError(
+                    f"{env_cfg.task}: only {len(episodes)} of {config.episodes} expert episodes succeeded in "
+                    f"{max_attempts} attempts (failed seeds {dropped}); raise max_attempts"
+                )
+            ep, ok = run_expert_episode(env, seed, config.steps_after_success)
+            if ok:
+                episodes.append(ep)
+                kept.append(seed)
+                bar.update(1)
+            else:
+                dropped.append(seed)
+            bar.set_postfix(dropped=len(dropped), steps=len(ep["action"]))
+            seed += 1
+    finally:
+        bar.close()
+        env.close()
+    report = CollectReport(kept, dropped, [len(e["action"]) for e in episodes], time.perf_counter() - t0)
+    if out is not None:
+        write_dataset(out, episodes, _provenance(config, env_cfg, report), overwrite=overwrite)
+    return episodes, report
+
+
+def _provenance(config: CollectConfig, env_cfg: MetaWorldConfig, report: CollectReport) -> dict[str, Any]:
+    versions = {}
+    for pkg in ("bridgepolicy", "metaworld", "mujoco", "gymnasium", "fpsample", "zarr", "numpy"):
+        try:
+            versions[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return {
+        "source": "bridgepolicy collect (MetaWorld v3 scripted expert)",
+        "task": env_cfg.task,
+        "env": dataclasses.asdict(env_cfg),
+        "seeds": report.kept_seeds,
+        "dropped_seeds": report.dropped_seeds,
+        "steps_after_success": config.steps_after_success,
+        "versions": versions,
+    }

@@ -1,0 +1,238 @@
+"""Demonstration datasets: zarr stores in the DP3 / FlowPolicy / BridgePolicy layout, and training windows.
+
+On disk (zarr v2 format, which the zarr 2.x of those code bases reads; T = total steps, E = episodes):
+
+    data/point_cloud  (T, N, 3 or 6) float32      data/state   (T, Ds) float32
+    data/action       (T, Da) float32             data/img     (T, H, W, 3) uint8      (optional)
+    data/depth        (T, H, W) float32 (optional) meta/episode_ends (E,) int64, exclusive ends
+
+The store's attributes record what made it (task, camera, crop, N, seeds, package versions).
+Writing goes to a temporary folder beside the target that is renamed into place at the end, so a
+crash never leaves a half-written dataset under the target name.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+import torch
+
+REQUIRED = ("point_cloud", "state", "action")
+OPTIONAL = ("img", "depth")
+
+
+class DatasetError(ValueError):
+    """A path that is not a dataset, or a store whose arrays do not fit together."""
+
+
+def write_dataset(
+    path: str | os.PathLike, episodes: Iterable[dict[str, np.ndarray]], attrs: dict[str, Any] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write episodes (each a dict of arrays with a leading time axis, keys as under ``data/``).
+
+    The target is replaced only once the new store is complete.
+    """
+    import numcodecs
+    import zarr
+
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
+    episodes = list(episodes)
+    if not episodes:
+        raise ValueError("no episodes to write")
+    keys = [k for k in (*REQUIRED, *OPTIONAL) if k in episodes[0]]
+    for k in REQUIRED:
+        if k not in episodes[0]:
+            raise ValueError(f"episodes must hold {REQUIRED}; missing {k!r}")
+    lengths = [len(ep["action"]) for ep in episodes]
+    for i, ep in enumerate(episodes):
+        for k in keys:
+            if k not in ep or len(ep[k]) != lengths[i]:
+                raise ValueError(f"episode {i}: {k!r} missing or not {lengths[i]} steps long")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        root = zarr.open_group(tmp, mode="w", zarr_format=2)
+        compressor = numcodecs.Blosc(cname="zstd", clevel=3, shuffle=numcodecs.Blosc.BITSHUFFLE)
+        for k in keys:
+            data = np.concatenate([ep[k] for ep in episodes], axis=0)
+            if k != "img":
+                data = data.astype(np.float32)
+            chunks = (min(100, len(data)), *data.shape[1:])
+            root.create_array(f"data/{k}", data=data, chunks=chunks, compressor=compressor)
+        ends = np.cumsum(lengths).astype(np.int64)
+        root.create_array("meta/episode_ends", data=ends, chunks=(len(ends),), compressor=None)
+        root.attrs.update(attrs or {})
+        if path.exists():
+            old = path.with_name(f".{path.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            path.rename(old)
+            tmp.rename(path)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+@dataclass
+class Demonstrations:
+    """A whole dataset in memory: arrays under ``data/`` (T, ...) and exclusive ``episode_ends`` (E,)."""
+
+    data: dict[str, np.ndarray]
+    episode_ends: np.ndarray
+    attrs: dict[str, Any]
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_ends)
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.episode_ends[-1])
+
+    def episode_slice(self, i: int) -> slice:
+        start = 0 if i == 0 else int(self.episode_ends[i - 1])
+        return slice(start, int(self.episode_ends[i]))
+
+    def episode(self, i: int) -> dict[str, np.ndarray]:
+        s = self.episode_slice(i)
+        return {k: v[s] for k, v in self.data.items()}
+
+
+def load_dataset(path: str | os.PathLike, keys: Iterable[str] | None = None) -> Demonstrations:
+    """Read a zarr store in the DP3 layout, checking it fits together. ``keys`` limits what is read."""
+    import zarr
+
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"{path} does not exist")
+    try:
+        root = zarr.open_group(path, mode="r")
+    except Exception as e:  # not a zarr group at all
+        raise DatasetError(f"{path} is not a zarr dataset ({type(e).__name__}: {e})") from None
+    members = set(_walk(root))
+    missing = [f"data/{k}" for k in REQUIRED if f"data/{k}" not in members]
+    if "meta/episode_ends" not in members:
+        missing.append("meta/episode_ends")
+    if missing:
+        raise DatasetError(
+            f"{path} is not a demonstration dataset: missing {', '.join(missing)} "
+            f"(expected data/point_cloud, data/state, data/action and meta/episode_ends)"
+        )
+    wanted = list(keys) if keys is not None else [k for k in (*REQUIRED, *OPTIONAL) if f"data/{k}" in members]
+    try:
+        data = {k: np.asarray(root[f"data/{k}"][:]) for k in wanted}
+        ends = np.asarray(root["meta/episode_ends"][:]).astype(np.int64)
+    except Exception as e:
+        raise DatasetError(f"{path}: could not read the arrays ({type(e).__name__}: {e}); the store may be truncated") from None
+    _check_consistent(path, data, ends)
+    return Demonstrations(data, ends, dict(root.attrs))
+
+
+def _walk(group, prefix: str = "") -> Iterable[str]:
+    for name, member in group.members():
+        full = f"{prefix}{name}"
+        if hasattr(member, "members"):
+            yield from _walk(member, full + "/")
+        else:
+            yield full
+
+
+def _check_consistent(path: Path, data: dict[str, np.ndarray], ends: np.ndarray) -> None:
+    if ends.ndim != 1 or len(ends) == 0:
+        raise DatasetError(f"{path}: meta/episode_ends must be a non-empty 1-D array, got shape {ends.shape}")
+    if ends[0] <= 0 or np.any(np.diff(ends) <= 0):
+        raise DatasetError(f"{path}: meta/episode_ends must be positive and strictly increasing, got {ends.tolist()[:10]}")
+    lengths = {k: len(v) for k, v in data.items()}
+    if len(set(lengths.values())) > 1:
+        raise DatasetError(f"{path}: the data arrays differ in length: {lengths}")
+    T = next(iter(lengths.values()))
+    if ends[-1] != T:
+        raise DatasetError(
+            f"{path}: meta/episode_ends ends at {ends[-1]} but the data hold {T} steps "
+            f"({'past the data: truncated store?' if ends[-1] > T else 'steps after the last episode'})"
+        )
+    if "point_cloud" in data and (data["point_cloud"].ndim != 3 or data["point_cloud"].shape[-1] not in (3, 6)):
+        raise DatasetError(f"{path}: data/point_cloud must be (T, N, 3 or 6), got {data['point_cloud'].shape}")
+    for k in ("state", "action"):
+        if k in data and data[k].ndim != 2:
+            raise DatasetError(f"{path}: data/{k} must be (T, D), got {data[k].shape}")
+
+
+def split_episodes(n_episodes: int, val_ratio: float = 0.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Episode indices (train, val); at least one training episode, ``round(val_ratio * n)`` for validation."""
+    if not 0.0 <= val_ratio < 1.0:
+        raise ValueError(f"val_ratio must lie in [0, 1), got {val_ratio}")
+    n_val = min(int(round(val_ratio * n_episodes)), n_episodes - 1)
+    perm = np.random.default_rng(seed).permutation(n_episodes)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+class WindowDataset(torch.utils.data.Dataset):
+    """Training windows: n_obs_steps observations and ``horizon`` actions starting at the same step.
+
+    As in DP3's sampler, windows may start up to ``n_obs_steps - 1`` steps before an episode and end up
+    to ``n_action_steps - 1`` steps after it; the missing frames repeat the episode's first or last frame.
+    Items: ``observation.state`` (To, Ds), ``observation.point_cloud`` (To, N, C), ``action`` (H, Da).
+    """
+
+    def __init__(
+        self,
+        demos: Demonstrations,
+        horizon: int = 8,
+        n_obs_steps: int = 2,
+        n_action_steps: int = 4,
+        episodes: Iterable[int] | None = None,
+    ):
+        self.demos = demos
+        self.horizon, self.n_obs_steps = horizon, n_obs_steps
+        pad_before, pad_after = n_obs_steps - 1, n_action_steps - 1
+        eps = range(demos.n_episodes) if episodes is None else episodes
+        index = []  # (first stored frame, end of stored frames, frames padded before them)
+        for e in eps:
+            s = demos.episode_slice(int(e))
+            length = s.stop - s.start
+            for i in range(-pad_before, length - horizon + pad_after + 1):
+                b0, b1 = max(i, 0), min(i + horizon, length)
+                index.append((s.start + b0, s.start + b1, b0 - i))
+        self.index = np.asarray(index, dtype=np.int64).reshape(-1, 3)
+        self.episodes = np.asarray(list(eps), dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _window(self, key: str, i: int, length: int) -> np.ndarray:
+        b0, b1, s0 = self.index[i]
+        src = self.demos.data[key][b0:b1]
+        idx = np.clip(np.arange(length) - s0, 0, len(src) - 1)
+        return src[idx]
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        To, H = self.n_obs_steps, self.horizon
+        return {
+            "observation.state": torch.from_numpy(self._window("state", i, To).astype(np.float32)),
+            "observation.point_cloud": torch.from_numpy(self._window("point_cloud", i, To).astype(np.float32)),
+            "action": torch.from_numpy(self._window("action", i, H).astype(np.float32)),
+        }
+
+    def normalizer_stats(self) -> dict[str, np.ndarray]:
+        """Per-channel samples for ``Policy.fit_normalizer``, from this split's episodes only."""
+        rows = np.concatenate([np.arange(*self.demos.episode_slice(int(e)).indices(self.demos.n_steps)) for e in self.episodes])
+        pc = self.demos.data["point_cloud"][rows]
+        return {
+            "action": self.demos.data["action"][rows],
+            "observation.state": self.demos.data["state"][rows],
+            # min and max per channel over every point are all the normaliser needs
+            "observation.point_cloud": np.stack([pc.min(axis=(0, 1)), pc.max(axis=(0, 1))]),
+        }
