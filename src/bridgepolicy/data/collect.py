@@ -8,7 +8,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -44,8 +44,12 @@ class CollectReport:
         )
 
 
-def run_expert_episode(env: MetaWorldPointCloudEnv, seed: int, steps_after_success: int = 0) -> tuple[dict, bool]:
-    """One expert rollout from ``reset(seed)``: arrays of the observations seen and actions taken."""
+def run_expert_episode(
+    env: MetaWorldPointCloudEnv, seed: int, steps_after_success: int = 0, on_step: Callable | None = None
+) -> tuple[dict, bool]:
+    """One expert rollout from ``reset(seed)``: arrays of the observations seen and actions taken.
+
+    ``on_step(env, obs, t)`` is called before each action, e.g. to take pictures."""
     policy = expert_policy(env.config.task)
     obs, _ = env.reset(seed=seed)
     frames: dict[str, list] = {"point_cloud": [], "state": [], "action": []}
@@ -58,6 +62,8 @@ def run_expert_episode(env: MetaWorldPointCloudEnv, seed: int, steps_after_succe
             # MetaWorld's experts warn on every step that their gains saturate; the env clips, as they say.
             warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
             action = np.clip(policy.get_action(env.raw_obs), -1.0, 1.0).astype(np.float32)
+        if on_step is not None:
+            on_step(env, obs, len(frames["action"]))
         frames["point_cloud"].append(obs["point_cloud"])
         frames["state"].append(obs["agent_pos"])
         frames["action"].append(action)
