@@ -64,9 +64,15 @@ class MetaWorldConfig:
 
 STATE_DIM, ACTION_DIM = 9, 4
 
-# Renderers must release their GL contexts before the interpreter tears EGL down.
+# Renderers must release their GL contexts before MuJoCo tears EGL down at exit. atexit runs its
+# callbacks last-registered first, so this registers once MuJoCo has been imported.
 _OPEN_ENVS: "weakref.WeakSet[MetaWorldPointCloudEnv]" = weakref.WeakSet()
-atexit.register(lambda: [env.close() for env in list(_OPEN_ENVS)])
+_close_registered = False
+
+
+def _close_open_envs() -> None:
+    for env in list(_OPEN_ENVS):
+        env.close()
 
 
 class MetaWorldPointCloudEnv(gym.Env):
@@ -111,6 +117,10 @@ class MetaWorldPointCloudEnv(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self.raw_obs: np.ndarray | None = None  # MetaWorld's 39-dim state vector, for the scripted experts
         self._t = 0
+        global _close_registered
+        if not _close_registered:
+            atexit.register(_close_open_envs)
+            _close_registered = True
         _OPEN_ENVS.add(self)
 
     # -- gymnasium ---------------------------------------------------------------------------------
