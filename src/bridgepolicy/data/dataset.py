@@ -198,32 +198,31 @@ class WindowDataset(torch.utils.data.Dataset):
         self.demos = demos
         self.horizon, self.n_obs_steps = horizon, n_obs_steps
         pad_before, pad_after = n_obs_steps - 1, n_action_steps - 1
-        eps = range(demos.n_episodes) if episodes is None else episodes
-        index = []  # (first stored frame, end of stored frames, frames padded before them)
-        for e in eps:
+        self.episodes = np.asarray(list(range(demos.n_episodes) if episodes is None else episodes), dtype=np.int64)
+        frames = []  # per window, the stored frame of each of its horizon steps
+        for e in self.episodes:
             s = demos.episode_slice(int(e))
             length = s.stop - s.start
-            for i in range(-pad_before, length - horizon + pad_after + 1):
-                b0, b1 = max(i, 0), min(i + horizon, length)
-                index.append((s.start + b0, s.start + b1, b0 - i))
-        self.index = np.asarray(index, dtype=np.int64).reshape(-1, 3)
-        self.episodes = np.asarray(list(eps), dtype=np.int64)
+            starts = np.arange(-pad_before, length - horizon + pad_after + 1)
+            # frames before the episode repeat its first frame, frames after it its last one
+            frames.append(s.start + np.clip(starts[:, None] + np.arange(horizon), 0, length - 1))
+        self.frames = np.concatenate(frames) if frames else np.zeros((0, horizon), dtype=np.int64)
 
     def __len__(self) -> int:
-        return len(self.index)
-
-    def _window(self, key: str, i: int, length: int) -> np.ndarray:
-        b0, b1, s0 = self.index[i]
-        src = self.demos.data[key][b0:b1]
-        idx = np.clip(np.arange(length) - s0, 0, len(src) - 1)
-        return src[idx]
+        return len(self.frames)
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        To, H = self.n_obs_steps, self.horizon
+        return {k: v[0] for k, v in self.batch(np.array([i])).items()}
+
+    def batch(self, indices: np.ndarray) -> dict[str, torch.Tensor]:
+        """Windows ``indices`` stacked: (B, To, ...) observations and (B, H, Da) actions, gathered at once."""
+        f = self.frames[np.asarray(indices)]
+        obs = f[:, : self.n_obs_steps]
+        d = self.demos.data
         return {
-            "observation.state": torch.from_numpy(self._window("state", i, To).astype(np.float32)),
-            "observation.point_cloud": torch.from_numpy(self._window("point_cloud", i, To).astype(np.float32)),
-            "action": torch.from_numpy(self._window("action", i, H).astype(np.float32)),
+            "observation.state": torch.from_numpy(d["state"][obs].astype(np.float32, copy=False)),
+            "observation.point_cloud": torch.from_numpy(d["point_cloud"][obs].astype(np.float32, copy=False)),
+            "action": torch.from_numpy(d["action"][f].astype(np.float32, copy=False)),
         }
 
     def normalizer_stats(self) -> dict[str, np.ndarray]:
