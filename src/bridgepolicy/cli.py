@@ -69,6 +69,77 @@ def _show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_sets(pairs: list[str]) -> dict:
+    """--set a.b=value pairs -> nested dict; values parse as JSON when they can (numbers, lists, true)."""
+    out: dict = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise ValueError(f"--set expects KEY=VALUE, got {pair!r}")
+        key, raw = pair.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        node = out
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return out
+
+
+def _train(args: argparse.Namespace) -> int:
+    from bridgepolicy.train import preset, train
+
+    overrides = _parse_sets(args.set)
+    for key in ("dataset", "head", "steps", "out", "seed"):
+        if getattr(args, key) is not None:
+            overrides[key] = getattr(args, key)
+    if args.no_eval:
+        overrides.setdefault("eval", {})["final"] = False
+    result = train(preset(args.preset, **overrides), resume=args.resume)
+    print(json.dumps(json.loads((result.out / "summary.json").read_text()) if (result.out / "summary.json").exists() else {}))
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from bridgepolicy.configs import from_dict
+    from bridgepolicy.envs.metaworld import MetaWorldConfig
+    from bridgepolicy.evaluate import env_config_for, evaluate
+    from bridgepolicy.train import load_trained
+
+    policy = load_trained(args.checkpoint)
+    env = _parse_sets(args.set)
+    if args.task:
+        env["task"] = args.task
+    if args.dataset:
+        from bridgepolicy.data.dataset import load_dataset
+
+        env_cfg = env_config_for(load_dataset(args.dataset, keys=["action"]).attrs, env)
+    else:
+        env_cfg = from_dict(MetaWorldConfig, {"n_points": policy.config.n_points, **env})
+    result = evaluate(policy, env_cfg, args.episodes, args.envs, args.seed, gifs=args.gifs, out=args.out)
+    lo, hi = result["ci95"]
+    print(f"{env_cfg.task}: success {result['success_rate']:.2f} (95% CI {lo:.2f}-{hi:.2f}) over {result['episodes']} "
+          f"episodes; results in {args.out}/eval.json")
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    from bridgepolicy.configs import from_dict
+    from bridgepolicy.pipeline import RunConfig, run
+
+    cfg = {k: v for k, v in vars(args).items() if k in ("task", "head", "episodes", "out", "seed", "preset") and v is not None}
+    sets = _parse_sets(args.set)
+    if sets:
+        cfg["train"] = sets
+    summary = run(from_dict(RunConfig, cfg))
+    print(f"run: {summary['head']} on {summary['task']}: success {summary['final_success_rate']:.2f} "
+          f"(95% CI {summary['final_success_ci95'][0]:.2f}-{summary['final_success_ci95'][1]:.2f}) in "
+          f"{summary['total_seconds']:.0f} s; report in {args.out}/report.md")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bridgepolicy", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -98,6 +169,38 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--out", default="outputs/show.png")
     v.set_defaults(func=_show)
+    t = sub.add_parser("train", help="train a policy head on a demonstration dataset")
+    t.add_argument("--dataset", required=True)
+    t.add_argument("--head", choices=["bridge", "diffusion", "flow", "regression"])
+    t.add_argument("--preset", default="cpu", help="cpu (default) or paper")
+    t.add_argument("--steps", type=int)
+    t.add_argument("--seed", type=int)
+    t.add_argument("--out")
+    t.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
+    t.add_argument("--no-eval", action="store_true", help="skip the final evaluation in the simulator")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config value, e.g. --set lr=3e-4 --set policy.unet=simple --set eval.episodes=5")
+    t.set_defaults(func=_train)
+    e = sub.add_parser("eval", help="roll out a trained policy in MetaWorld and report its success rate")
+    e.add_argument("checkpoint", help="a run folder, a checkpoint folder or a policy folder")
+    e.add_argument("--task", help="default: the task of --dataset, else door-open")
+    e.add_argument("--dataset", help="evaluate in the environment this dataset was collected in")
+    e.add_argument("--episodes", type=int, default=20)
+    e.add_argument("--envs", type=int, default=10, help="environments stepped in lockstep")
+    e.add_argument("--seed", type=int, default=100_000)
+    e.add_argument("--gifs", type=int, default=0)
+    e.add_argument("--out", default="outputs/eval")
+    e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="environment config overrides")
+    e.set_defaults(func=_eval)
+    r = sub.add_parser("run", help="the main job: collect demos, train BridgePolicy, evaluate, write a report")
+    r.add_argument("--task")
+    r.add_argument("--head")
+    r.add_argument("--episodes", type=int)
+    r.add_argument("--preset")
+    r.add_argument("--seed", type=int)
+    r.add_argument("--out", default="outputs/run")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="training config overrides")
+    r.set_defaults(func=_run)
     i = sub.add_parser("info", help="print the parameter count of every head and U-Net preset")
     i.set_defaults(func=_info)
     return parser

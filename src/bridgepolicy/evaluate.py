@@ -1,0 +1,144 @@
+"""Rollouts of a policy in MetaWorld: success rate with a confidence interval, per-episode results.
+
+Several environments step in lockstep and the policy sees their observations as one batch. Episode k
+starts from seed ``seed + k``, so a result names exactly the start states it was measured on.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from bridgepolicy.envs.metaworld import ACTION_DIM, STATE_DIM, MetaWorldConfig, MetaWorldPointCloudEnv
+from bridgepolicy.policies import Policy
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate (sound at 0 and n successes, unlike the normal one)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def env_config_for(dataset_attrs: dict[str, Any], overrides: dict[str, Any] | None = None) -> MetaWorldConfig:
+    """The environment a dataset was collected in (task, camera, crop, N), with overrides."""
+    from bridgepolicy.configs import from_dict
+
+    recorded = dict(dataset_attrs.get("env", {}))
+    if not recorded and "task" in dataset_attrs:
+        recorded = {"task": dataset_attrs["task"]}
+    for k in ("render_image", "render_depth"):
+        recorded.pop(k, None)
+    merged = {**recorded, **(overrides or {})}
+    if "task" not in merged:
+        raise ValueError("the dataset does not record its task: give the environment's task explicitly")
+    return from_dict(MetaWorldConfig, merged)
+
+
+def check_compatible(policy: Policy, env_cfg: MetaWorldConfig) -> None:
+    c = policy.config
+    if c.action_dim != ACTION_DIM or c.state_dim != STATE_DIM:
+        raise ValueError(
+            f"the policy acts in {c.action_dim} dimensions from a {c.state_dim}-dim state, but MetaWorld's "
+            f"action is {ACTION_DIM}-dim and its state {STATE_DIM}-dim: it was trained on other data"
+        )
+    if env_cfg.n_points != c.n_points:
+        raise ValueError(f"the environment samples {env_cfg.n_points} points, the policy expects {c.n_points}")
+
+
+@torch.no_grad()
+def evaluate(
+    policy: Policy,
+    env_config: MetaWorldConfig,
+    episodes: int = 20,
+    n_envs: int = 10,
+    seed: int = 100_000,
+    gifs: int = 0,
+    out: str | Path | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Roll out ``episodes`` episodes, ``n_envs`` at a time; writes ``eval.json`` (and GIFs) into ``out``."""
+    from tqdm import tqdm
+
+    check_compatible(policy, env_config)
+    policy.eval()
+    n_envs = max(1, min(n_envs, episodes))
+    envs = [MetaWorldPointCloudEnv(env_config) for _ in range(n_envs)]
+    results: list[dict[str, Any]] = []
+    frames: dict[int, list[np.ndarray]] = {}
+    t0 = time.perf_counter()
+    bar = tqdm(total=episodes, desc=f"eval {env_config.task}", unit="ep", disable=not progress)
+    try:
+        for first in range(0, episodes, n_envs):
+            ids = list(range(first, min(first + n_envs, episodes)))
+            active = envs[: len(ids)]
+            obs = [env.reset(seed=seed + k)[0] for env, k in zip(active, ids)]
+            done = [False] * len(ids)
+            success_at: list[int | None] = [None] * len(ids)
+            policy.reset()
+            gen = torch.Generator(device=policy.device).manual_seed(seed + first)
+            for t in range(env_config.max_episode_steps):
+                for j, k in enumerate(ids):
+                    if k < gifs and not done[j]:
+                        frames.setdefault(k, []).append(active[j].render_rgb())
+                batch = {
+                    "observation.state": torch.from_numpy(np.stack([o["agent_pos"] for o in obs])),
+                    "observation.point_cloud": torch.from_numpy(np.stack([o["point_cloud"] for o in obs])),
+                }
+                actions = policy.select_action(batch, generator=gen).cpu().numpy()
+                for j, env in enumerate(active):
+                    if done[j]:
+                        continue  # finished episodes keep their last observation in the batch
+                    obs[j], _, _, truncated, info = env.step(actions[j])
+                    if info["success"]:
+                        success_at[j] = t + 1
+                    if info["success"] or truncated:
+                        done[j] = True
+                        bar.update(1)
+                if all(done):
+                    break
+            for j, k in enumerate(ids):
+                results.append({"episode": k, "seed": seed + k, "success": success_at[j] is not None,
+                                "steps": success_at[j] if success_at[j] is not None else env_config.max_episode_steps})
+    finally:
+        bar.close()
+        for env in envs:
+            env.close()
+    n_ok = sum(r["success"] for r in results)
+    lo, hi = wilson_interval(n_ok, len(results))
+    steps_ok = [r["steps"] for r in results if r["success"]]
+    summary = {
+        "task": env_config.task,
+        "episodes": len(results),
+        "success_rate": n_ok / len(results),
+        "ci95": [round(lo, 4), round(hi, 4)],
+        "mean_steps_to_success": float(np.mean(steps_ok)) if steps_ok else None,
+        "seeds": [seed, seed + episodes - 1],
+        "seconds": round(time.perf_counter() - t0, 1),
+        "per_episode": results,
+    }
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "eval.json").write_text(json.dumps(summary, indent=2))
+        for k, images in frames.items():
+            write_gif(images, out / f"rollout_{k:02d}.gif")
+    return summary
+
+
+def write_gif(images: list[np.ndarray], path: Path, fps: int = 20) -> Path:
+    from PIL import Image
+
+    pil = [Image.fromarray(im) for im in images]
+    pil[0].save(path, save_all=True, append_images=pil[1:], duration=int(1000 / fps), loop=0)
+    return path

@@ -1,0 +1,100 @@
+"""The main job: demonstrations, training and evaluation of BridgePolicy on one MetaWorld task, with a
+report folder a person can open (``report.md``, the training curve, the success rate, rollout GIFs)."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from bridgepolicy.configs import to_dict
+
+
+@dataclass
+class RunConfig:
+    task: str = "door-open"
+    head: str = "bridge"
+    episodes: int = 10  # expert demonstrations
+    n_points: int = 256  # the cpu preset's cloud size
+    preset: str = "cpu"
+    train: dict = field(default_factory=dict)  # TrainConfig overrides on top of the preset
+    eval_episodes: int = 20
+    gifs: int = 2
+    seed: int = 0
+    out: str = "outputs/run"
+
+
+def run(config: RunConfig) -> dict[str, Any]:
+    from bridgepolicy.data.collect import CollectConfig, collect
+    from bridgepolicy.envs.metaworld import MetaWorldConfig
+    from bridgepolicy.train import preset, train
+
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    data = out / f"{config.task}.zarr"
+    env = MetaWorldConfig(task=config.task, n_points=config.n_points)
+    if not data.exists():
+        _, report = collect(CollectConfig(episodes=config.episodes, seed=config.seed, env=env), out=data)
+        print(f"collect: {report.summary()}", flush=True)
+    t_collect = time.perf_counter() - t0
+    overrides = {"eval": {"episodes": config.eval_episodes, "gifs": config.gifs}, **config.train}
+    train_cfg = preset(config.preset, dataset=str(data), head=config.head, seed=config.seed, out=str(out / "train"),
+                       **overrides)
+    result = train(train_cfg, resume=True)
+    total = time.perf_counter() - t0
+    summary = json.loads((out / "train" / "summary.json").read_text())
+    summary.update({"task": config.task, "collect_seconds": round(t_collect, 1), "total_seconds": round(total, 1),
+                    "run_config": to_dict(config)})
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    _plot_curve(out / "train" / "metrics.jsonl", out / "training_curve.png")
+    _write_report(out, summary, result.final_eval)
+    return summary
+
+
+def _plot_curve(metrics: Path, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if "loss" in r]
+    keys = [k for k in ("loss", "loss_db", "loss_align") if any(k in r for r in rows)]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for k in keys:
+        pts = np.array([(r["step"], r[k]) for r in rows if k in r])
+        ax.plot(pts[:, 0], pts[:, 1], label=k)
+    ax.set_xlabel("gradient step")
+    ax.set_ylabel("training loss")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
+def _write_report(out: Path, s: dict[str, Any], final_eval: dict[str, Any] | None) -> None:
+    lines = [
+        f"# {s['head']} on MetaWorld {s['task']}",
+        "",
+        f"- demonstrations: {s['run_config']['episodes']} expert episodes ({s['collect_seconds']} s to collect)",
+        f"- training: {s['steps']} gradient steps, {s['train_seconds']} s ({s['seconds_per_step']} s per step), "
+        f"final loss {s['final_loss']:.4f}",
+    ]
+    if final_eval is not None:
+        lo, hi = final_eval["ci95"]
+        steps = final_eval["mean_steps_to_success"]
+        lines.append(
+            f"- **success rate {final_eval['success_rate']:.2f}** (95% CI {lo:.2f}-{hi:.2f}) over "
+            f"{final_eval['episodes']} episodes, seeds {final_eval['seeds'][0]}-{final_eval['seeds'][1]}"
+            + (f"; {steps:.0f} steps to success on average" if steps else "")
+        )
+    lines += [f"- total time {s['total_seconds']} s", "", "![training curve](training_curve.png)", ""]
+    for gif in sorted((out / "train" / "eval").glob("*.gif")):
+        lines.append(f"![{gif.stem}](train/eval/{gif.name})")
+    (out / "report.md").write_text("\n".join(lines) + "\n")

@@ -1,0 +1,394 @@
+"""Training: one loop for every head, from a demonstration dataset to an EMA policy.
+
+    result = train(TrainConfig(dataset="data/door-open.zarr", head="bridge"))
+
+* Presets (``preset("cpu")``, ``preset("paper")``) hold every hyperparameter; the CLI only overrides.
+* The data order is a function of (seed, epoch) and the heads' noise is drawn after reseeding torch with
+  (seed, rank, step), so ``resume=True`` continues a killed run from its last checkpoint to the same
+  weights as an uninterrupted run on CPU.
+* Checkpoints are folders written under a temporary name and renamed into place; ``latest`` (a one-line
+  file replaced atomically) names the newest complete one.
+* Under ``torchrun`` the model is wrapped in DistributedDataParallel; each rank takes its share of every
+  global batch, the normaliser is fitted from the same data on every rank, and only rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from bridgepolicy.configs import from_dict, to_dict
+from bridgepolicy.data.dataset import WindowDataset, load_dataset, split_episodes
+from bridgepolicy.policies import Policy, make_policy
+from bridgepolicy.policies.base import load_policy
+
+
+@dataclass
+class EvalSettings:
+    every_steps: int = 0  # periodic evaluation during training; 0 = only the final one
+    episodes: int = 20
+    n_envs: int = 10
+    seed: int = 100_000  # evaluation seeds are seed, seed + 1, ...; demonstrations use 0, 1, ...
+    final: bool = True
+    gifs: int = 0  # rollouts of the final evaluation saved as GIF
+    env: dict = field(default_factory=dict)  # MetaWorldConfig overrides (task and cloud come from the dataset)
+
+
+@dataclass
+class TrainConfig:
+    dataset: str = ""
+    head: str = "bridge"
+    policy: dict = field(default_factory=dict)  # overrides of the head's config, e.g. {"unet": "paper"}
+    steps: int = 1000  # gradient steps (ignored when epochs is set)
+    epochs: int | None = None
+    batch_size: int = 64  # global batch, split across ranks
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    betas: tuple[float, float] = (0.95, 0.999)
+    warmup_steps: int = 500
+    ema: bool = True
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    val_ratio: float = 0.0
+    seed: int = 0
+    out: str = "outputs/train"
+    log_every: int = 10
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 2
+    threads: int = 2  # torch intra-op threads per process (0: leave torch's default)
+    device: str = "cpu"
+    progress: bool = True
+    eval: EvalSettings = field(default_factory=EvalSettings)
+
+
+# Every hyperparameter of a preset in one place. `paper` is the paper's simulation table (Table 9) with
+# DP3's optimiser, warmup and EMA; `cpu` is a budget two cores carry in minutes.
+PRESETS: dict[str, dict[str, Any]] = {
+    # 256 points per cloud: the point encoder is most of a step's cost on a CPU (0.19 s per step at 256
+    # points against 0.42 s at 512 for the diffusion head, batch 64, two cores).
+    "cpu": dict(steps=1000, batch_size=64, lr=1e-4, warmup_steps=100, checkpoint_every=250,
+                policy=dict(unet="cpu", n_points=256)),
+    "paper": dict(epochs=3000, batch_size=256, lr=1e-4, weight_decay=1e-6, warmup_steps=500, checkpoint_every=5000,
+                  policy=dict(unet="paper", horizon=8, n_obs_steps=2, n_action_steps=4)),
+}
+
+
+def preset(name: str, **overrides: Any) -> TrainConfig:
+    """A preset's TrainConfig with overrides; nested dicts (policy, eval) merge into the preset's."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}")
+    merged = copy.deepcopy(PRESETS[name])
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = {**merged[key], **value}
+        else:
+            merged[key] = value
+    return from_dict(TrainConfig, merged)
+
+
+@dataclass
+class TrainResult:
+    out: Path
+    policy: Policy  # the EMA policy (the one evaluated)
+    steps: int
+    seconds: float
+    history: list[dict[str, float]]
+    evaluations: list[dict[str, Any]]
+    final_eval: dict[str, Any] | None
+
+
+# -- distributed --------------------------------------------------------------------------------------
+def _dist_setup() -> tuple[int, int]:
+    if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    if dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def batch_indices(n: int, batch_size: int, seed: int, epoch: int, rank: int = 0, world: int = 1) -> np.ndarray:
+    """This rank's windows for each global batch of an epoch: (batches, batch_size // world).
+
+    The permutation depends only on (seed, epoch); global batch b is perm[b * B : (b + 1) * B] and rank r
+    takes its r-th contiguous share. The last incomplete batch is dropped.
+    """
+    perm = np.random.default_rng([seed, epoch]).permutation(n)
+    n_batches = n // batch_size
+    per_rank = batch_size // world
+    return perm[: n_batches * batch_size].reshape(n_batches, world, per_rank)[:, rank]
+
+
+# -- checkpoints --------------------------------------------------------------------------------------
+STATE_NAME, LATEST_NAME = "training_state.pt", "latest"
+
+
+def _write_checkpoint(ckpt_dir: Path, step: int, state: dict, ema_policy: Policy, config: TrainConfig) -> Path:
+    final = ckpt_dir / f"step_{step:07d}"
+    tmp = ckpt_dir / f".tmp_step_{step:07d}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    torch.save(state, tmp / STATE_NAME)
+    ema_policy.save_pretrained(tmp / "policy")
+    (tmp / "train_config.json").write_text(json.dumps(to_dict(config), indent=2))
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    latest_tmp = ckpt_dir / f".{LATEST_NAME}.tmp"
+    latest_tmp.write_text(final.name + "\n")
+    os.replace(latest_tmp, ckpt_dir / LATEST_NAME)
+    return final
+
+
+def latest_checkpoint(out: str | os.PathLike) -> Path | None:
+    """The newest complete checkpoint of a run folder, or None."""
+    ckpt_dir = Path(out) / "checkpoints"
+    pointer = ckpt_dir / LATEST_NAME
+    if not pointer.is_file():
+        return None
+    path = ckpt_dir / pointer.read_text().strip()
+    return path if (path / STATE_NAME).is_file() else None
+
+
+def _prune(ckpt_dir: Path, keep: int) -> None:
+    done = sorted(p for p in ckpt_dir.glob("step_*") if p.is_dir())
+    for p in done[:-keep] if keep > 0 else []:
+        shutil.rmtree(p, ignore_errors=True)
+
+
+# -- the loop -----------------------------------------------------------------------------------------
+def build_policy(config: TrainConfig, demos) -> Policy:
+    """The head's policy with the data's shapes; a shape the config fixes must match the data."""
+    data = demos.data
+    shapes = dict(
+        state_dim=data["state"].shape[1], action_dim=data["action"].shape[1], n_points=data["point_cloud"].shape[1]
+    )
+    overrides = dict(config.policy)
+    for key, value in shapes.items():
+        if key in overrides and key != "n_points" and overrides[key] != value:
+            raise ValueError(f"config sets {key}={overrides[key]} but the dataset {config.dataset} has {key}={value}")
+    overrides.setdefault("n_points", shapes["n_points"])
+    overrides.update({k: v for k, v in shapes.items() if k != "n_points"})
+    return make_policy(config.head, **overrides)
+
+
+def train(config: TrainConfig, resume: bool = False) -> TrainResult:
+    from tqdm import tqdm
+
+    rank, world = _dist_setup()
+    if config.batch_size % world:
+        raise ValueError(f"batch_size {config.batch_size} must be divisible by the number of processes {world}")
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    device = torch.device(config.device if config.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
+    if device.type == "cuda" and world > 1:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    out = Path(config.out)
+    ckpt_dir = out / "checkpoints"
+
+    demos = load_dataset(config.dataset)
+    train_eps, _ = split_episodes(demos.n_episodes, config.val_ratio, config.seed)
+    dataset = WindowDataset(demos, episodes=train_eps, **_window_args(config))
+    torch.manual_seed(config.seed)  # identical initial weights on every rank
+    policy = build_policy(config, demos)
+    policy.fit_normalizer(dataset.normalizer_stats())
+    policy.to(device)
+    if len(dataset) < config.batch_size:
+        raise ValueError(f"the dataset has {len(dataset)} training windows, fewer than batch_size {config.batch_size}")
+    steps_per_epoch = len(dataset) // config.batch_size
+    total = config.epochs * steps_per_epoch if config.epochs else config.steps
+
+    opt = torch.optim.AdamW(policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay)
+    from diffusers.optimization import get_scheduler
+    from diffusers.training_utils import EMAModel
+
+    sched = get_scheduler("cosine", opt, num_warmup_steps=config.warmup_steps, num_training_steps=total)
+    ema = EMAModel(policy.parameters(), decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power)
+
+    step, history, evaluations = 0, [], []
+    if resume and (ckpt := latest_checkpoint(out)) is not None:
+        step, history, evaluations = _restore(ckpt, policy, opt, sched, ema)
+    start_step = step
+
+    model = policy
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=True)
+    writer = _Logger(out, enabled=rank == 0, resume=bool(step))
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "train_config.json").write_text(json.dumps(to_dict(config), indent=2))
+    bar = tqdm(total=total, initial=step, desc=f"train {config.head}", disable=not (config.progress and rank == 0))
+    t0 = time.perf_counter()
+    epoch_order = None
+    policy.train()
+    while step < total:
+        epoch, pos = divmod(step, steps_per_epoch)
+        if pos == 0 or epoch_order is None:
+            epoch_order = batch_indices(len(dataset), config.batch_size, config.seed, epoch, rank, world)
+        batch = {k: v.to(device) for k, v in dataset.batch(epoch_order[pos]).items()}
+        torch.manual_seed(_noise_seed(config.seed, rank, step))  # the heads' t and noise for this step
+        policy.on_train_step(step, total)
+        loss, metrics = model(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if config.ema:
+            ema.step(policy.parameters())
+        step += 1
+        metrics = {"step": step, "epoch": epoch, "lr": sched.get_last_lr()[0], **metrics}
+        history.append(metrics)
+        if step % config.log_every == 0 or step == total:
+            writer.log(metrics)
+        bar.update(1)
+        bar.set_postfix(loss=f"{metrics['loss']:.4f}", epoch=epoch)
+        periodic = config.eval.every_steps and step % config.eval.every_steps == 0 and step < total
+        if periodic and rank == 0:
+            ev = _evaluate(config, demos, _ema_policy(policy, ema, config), out / "evals" / f"step_{step:07d}", gifs=0)
+            evaluations.append({"step": step, "success_rate": ev["success_rate"]})
+            writer.log({"step": step, "eval/success_rate": ev["success_rate"]})
+            policy.train()
+        if step % config.checkpoint_every == 0 or step == total:
+            if rank == 0:
+                state = {
+                    "step": step, "model": policy.state_dict(), "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(), "ema": ema.state_dict(), "history": history,
+                    "evaluations": evaluations,
+                }
+                _write_checkpoint(ckpt_dir, step, state, _ema_policy(policy, ema, config), config)
+                _prune(ckpt_dir, config.keep_checkpoints)
+            if world > 1:
+                dist.barrier()
+    bar.close()
+    seconds = time.perf_counter() - t0
+    final_policy = _ema_policy(policy, ema, config).eval()
+    final_eval = None
+    if rank == 0:
+        final_policy.save_pretrained(out / "policy")
+        (out / "policy" / "train_config.json").write_text(json.dumps(to_dict(config), indent=2))
+        if config.eval.final:
+            final_eval = _evaluate(config, demos, final_policy, out / "eval", gifs=config.eval.gifs)
+        summary = _summary(config, step, step - start_step, seconds, history, evaluations, final_eval, world)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    writer.close()
+    return TrainResult(out, final_policy, step, seconds, history, evaluations, final_eval)
+
+
+def _window_args(config: TrainConfig) -> dict[str, int]:
+    from bridgepolicy.policies import POLICIES
+
+    defaults = {f.name: f.default for f in dataclasses.fields(POLICIES[config.head].config_class)}
+    return {k: config.policy.get(k, defaults[k]) for k in ("horizon", "n_obs_steps", "n_action_steps")}
+
+
+def _noise_seed(seed: int, rank: int, step: int) -> int:
+    return (seed * 1_000_003 + rank * 7_919 + step) % (2**63)
+
+
+def _ema_policy(policy: Policy, ema, config: TrainConfig) -> Policy:
+    """A copy of the policy holding the EMA weights of every module inference uses."""
+    copied = copy.deepcopy(policy)
+    if config.ema:
+        ema.copy_to(copied.parameters())
+    return copied
+
+
+def _restore(ckpt: Path, policy, opt, sched, ema) -> tuple[int, list, list]:
+    state = torch.load(ckpt / STATE_NAME, weights_only=True)
+    try:
+        policy.load_state_dict(state["model"])
+    except RuntimeError as e:
+        raise ValueError(f"{ckpt} was trained with another config or data shape than this run: {e}") from None
+    opt.load_state_dict(state["optimizer"])
+    sched.load_state_dict(state["scheduler"])
+    ema.load_state_dict(state["ema"])
+    return int(state["step"]), list(state["history"]), list(state["evaluations"])
+
+
+def _evaluate(config: TrainConfig, demos, policy: Policy, out: Path, gifs: int) -> dict[str, Any]:
+    from bridgepolicy.evaluate import env_config_for, evaluate
+
+    env_cfg = env_config_for(demos.attrs, config.eval.env)
+    result = evaluate(
+        policy, env_cfg, episodes=config.eval.episodes, n_envs=config.eval.n_envs, seed=config.eval.seed,
+        gifs=gifs, out=out, progress=config.progress,
+    )
+    return result
+
+
+def _summary(config, steps, steps_this_run, seconds, history, evaluations, final_eval, world) -> dict[str, Any]:
+    rates = sorted((e["success_rate"] for e in evaluations), reverse=True)
+    if final_eval is not None:
+        rates_all = sorted(rates + [final_eval["success_rate"]], reverse=True)
+    else:
+        rates_all = rates
+    return {
+        "head": config.head,
+        "dataset": config.dataset,
+        "steps": steps,
+        "processes": world,
+        "train_seconds": round(seconds, 1),
+        "seconds_per_step": round(seconds / max(steps_this_run, 1), 4),
+        "final_loss": history[-1]["loss"] if history else None,
+        "final_success_rate": final_eval["success_rate"] if final_eval else None,
+        "final_success_ci95": final_eval["ci95"] if final_eval else None,
+        "evaluations": evaluations,
+        # the paper's protocol: the mean of the 5 best evaluations (optimistically biased)
+        "best5_success_rate": float(np.mean(rates_all[:5])) if rates_all else None,
+    }
+
+
+class _Logger:
+    """Metrics to metrics.jsonl and TensorBoard (rank 0 only)."""
+
+    def __init__(self, out: Path, enabled: bool, resume: bool):
+        self.enabled = enabled
+        self.tb = None
+        if not enabled:
+            return
+        out.mkdir(parents=True, exist_ok=True)
+        self.file = open(out / "metrics.jsonl", "a" if resume else "w")
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(out / "tensorboard"))
+        except ImportError:  # tensorboard is optional at run time
+            self.tb = None
+
+    def log(self, metrics: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        self.file.write(json.dumps(metrics) + "\n")
+        self.file.flush()
+        if self.tb is not None:
+            for k, v in metrics.items():
+                if k != "step" and isinstance(v, (int, float)) and math.isfinite(v):
+                    self.tb.add_scalar(k, v, metrics["step"])
+
+    def close(self) -> None:
+        if self.enabled:
+            self.file.close()
+            if self.tb is not None:
+                self.tb.close()
+
+
+def load_trained(path: str | os.PathLike) -> Policy:
+    """A policy from a run folder (its final policy), a checkpoint folder, or a policy folder."""
+    path = Path(path)
+    for candidate in (path / "policy", path, ):
+        if (candidate / "config.json").is_file():
+            return load_policy(candidate)
+    ckpt = latest_checkpoint(path)
+    if ckpt is not None:
+        return load_policy(ckpt / "policy")
+    raise FileNotFoundError(f"{path} holds no policy: expected a run folder, a checkpoint or a policy folder")
