@@ -40,7 +40,8 @@ def run(config: RunConfig) -> dict[str, Any]:
         _, report = collect(CollectConfig(episodes=config.episodes, seed=config.seed, env=env), out=data)
         print(f"collect: {report.summary()}", flush=True)
     t_collect = time.perf_counter() - t0
-    overrides = {"eval": {"episodes": config.eval_episodes, "gifs": config.gifs}, **config.train}
+    overrides = dict(config.train)
+    overrides["eval"] = {"episodes": config.eval_episodes, "gifs": config.gifs, **config.train.get("eval", {})}
     train_cfg = preset(config.preset, dataset=str(data), head=config.head, seed=config.seed, out=str(out / "train"),
                        **overrides)
     result = train(train_cfg, resume=True)
@@ -67,7 +68,7 @@ def _plot_curve(metrics: Path, png: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
     for k in keys:
         pts = np.array([(r["step"], r[k]) for r in rows if k in r])
-        ax.plot(pts[:, 0], pts[:, 1], label=k)
+        ax.plot(pts[:, 0], pts[:, 1], marker="o" if len(pts) < 5 else None, label=k)
     ax.set_xlabel("gradient step")
     ax.set_ylabel("training loss")
     ax.set_yscale("log")

@@ -76,10 +76,11 @@ class TrainConfig:
 # Every hyperparameter of a preset in one place. `paper` is the paper's simulation table (Table 9) with
 # DP3's optimiser, warmup and EMA; `cpu` is a budget two cores carry in minutes.
 PRESETS: dict[str, dict[str, Any]] = {
-    # 256 points per cloud: the point encoder is most of a step's cost on a CPU (0.19 s per step at 256
-    # points against 0.42 s at 512 for the diffusion head, batch 64, two cores).
+    # The cloud size comes from the dataset. For CPU runs collect 256 points (`bridgepolicy run` does):
+    # the point encoder is most of a step's cost (0.19 s per step at 256 points against 0.42 s at 512
+    # for the diffusion head, batch 64, two cores).
     "cpu": dict(steps=1000, batch_size=64, lr=1e-4, warmup_steps=100, checkpoint_every=250,
-                policy=dict(unet="cpu", n_points=256)),
+                policy=dict(unet="cpu")),
     "paper": dict(epochs=3000, batch_size=256, lr=1e-4, weight_decay=1e-6, warmup_steps=500, checkpoint_every=5000,
                   policy=dict(unet="paper", horizon=8, n_obs_steps=2, n_action_steps=4)),
 }
@@ -272,6 +273,8 @@ def train(config: TrainConfig, resume: bool = False) -> TrainResult:
     bar.close()
     seconds = time.perf_counter() - t0
     final_policy = _ema_policy(policy, ema, config).eval()
+    if world > 1:
+        _check_replicas_agree(final_policy)
     final_eval = None
     if rank == 0:
         final_policy.save_pretrained(out / "policy")
@@ -289,6 +292,16 @@ def _window_args(config: TrainConfig) -> dict[str, int]:
 
     defaults = {f.name: f.default for f in dataclasses.fields(POLICIES[config.head].config_class)}
     return {k: config.policy.get(k, defaults[k]) for k in ("horizon", "n_obs_steps", "n_action_steps")}
+
+
+def _check_replicas_agree(policy: Policy) -> None:
+    """Every rank must hold the same EMA weights and normaliser; compare them with rank 0's."""
+    flat = torch.cat([t.detach().double().flatten().cpu() for t in policy.state_dict().values()])
+    mine = torch.stack([flat.sum(), (flat * torch.arange(len(flat), dtype=torch.float64)).sum()])
+    ref = mine.clone()
+    dist.broadcast(ref, src=0)
+    if not torch.equal(mine, ref):
+        raise RuntimeError(f"rank {dist.get_rank()}: EMA weights or normaliser differ from rank 0's")
 
 
 def _noise_seed(seed: int, rank: int, step: int) -> int:

@@ -1,0 +1,205 @@
+"""Training and evaluation end to end, through the real simulator, at smoke size."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from bridgepolicy.data.collect import CollectConfig, collect
+from bridgepolicy.data.dataset import load_dataset, write_dataset
+from bridgepolicy.envs.metaworld import MetaWorldConfig
+from bridgepolicy.evaluate import env_config_for, evaluate, wilson_interval
+from bridgepolicy.policies import BridgePolicy
+from bridgepolicy.train import latest_checkpoint, load_trained, preset, train
+
+TINY_POLICY = dict(
+    unet=dict(down_dims=[16, 32], step_embed_dim=16),
+    encoder=dict(point_hidden=[16, 16], point_out=16, state_out=16),
+)
+SHORT_EVAL = dict(episodes=2, n_envs=2, env=dict(max_episode_steps=40))
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos") / "reach.zarr"
+    collect(CollectConfig(episodes=2, env=MetaWorldConfig(task="reach", n_points=64)), out, progress=False)
+    return out
+
+
+def tiny(demos, out, head="bridge", steps=4, **kw):
+    kw["eval"] = {**SHORT_EVAL, **kw.get("eval", {})}
+    kw["policy"] = {**TINY_POLICY, **kw.get("policy", {})}
+    return preset("cpu", dataset=str(demos), head=head, steps=steps, batch_size=16, out=str(out), progress=False,
+                  warmup_steps=1, checkpoint_every=2, **kw)
+
+
+@pytest.mark.parametrize("head", ["bridge", "diffusion", "flow", "regression"])
+def test_every_head_trains_and_is_evaluated_in_the_simulator(demos, tmp_path, head):
+    result = train(tiny(demos, tmp_path, head))
+    assert result.steps == 4 and np.isfinite(result.history[-1]["loss"])
+    ev = result.final_eval
+    assert ev["episodes"] == 2 and [r["seed"] for r in ev["per_episode"]] == [100_000, 100_001]
+    assert 0.0 <= ev["success_rate"] <= 1.0 and len(ev["ci95"]) == 2
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["head"] == head and summary["final_success_rate"] == ev["success_rate"]
+    assert (tmp_path / "eval" / "eval.json").is_file()
+    lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
+    assert json.loads(lines[-1])["step"] == 4
+    assert any((tmp_path / "tensorboard").iterdir())
+    policy = load_trained(tmp_path)
+    assert policy.name == head and policy.config.n_points == 64
+
+
+def _online_and_ema(demos, out, **policy):
+    result = train(tiny(demos, out, "bridge", steps=6, eval={"final": False}, policy=policy))
+    online = torch.load(latest_checkpoint(out) / "training_state.pt", weights_only=True)["model"]
+    return online, result.policy.state_dict()
+
+
+def test_the_ema_policy_covers_every_module_used_at_inference(demos, tmp_path):
+    online, ema = _online_and_ema(demos, tmp_path, freeze_aligner_at=1.0)  # aligner trained throughout
+    for prefix in ("encoder.", "aligner.", "unet."):
+        names = [k for k in online if k.startswith(prefix)]
+        assert names and any(not torch.equal(online[k], ema[k]) for k in names), prefix
+
+
+def test_once_frozen_the_aligner_of_the_ema_policy_is_the_frozen_aligner(demos, tmp_path):
+    # the U-Net learns against the frozen aligner's z_obs, so inference must use that same aligner
+    online, ema = _online_and_ema(demos, tmp_path, freeze_aligner_at=0.5)
+    aligner = [k for k in online if k.startswith("aligner.")]
+    assert all(torch.equal(online[k], ema[k]) for k in aligner)
+    assert any(not torch.equal(online[k], ema[k]) for k in online if k.startswith("unet."))
+
+
+def test_a_killed_run_resumes_to_the_same_weights_as_an_uninterrupted_one(demos, tmp_path, monkeypatch):
+    steps = 6
+    full = train(tiny(demos, tmp_path / "full", steps=steps, eval={"final": False}))
+    calls = {"n": 0}
+    original = BridgePolicy.on_train_step
+
+    def killed_after_step_3(self, step, total):
+        if step == 3:
+            raise KeyboardInterrupt  # the checkpoint of step 2 is the last one written
+        return original(self, step, total)
+
+    monkeypatch.setattr(BridgePolicy, "on_train_step", killed_after_step_3)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny(demos, tmp_path / "killed", steps=steps, eval={"final": False}))
+    assert latest_checkpoint(tmp_path / "killed").name == "step_0000002"
+    monkeypatch.setattr(BridgePolicy, "on_train_step", original)
+    resumed = train(tiny(demos, tmp_path / "killed", steps=steps, eval={"final": False}), resume=True)
+    a = load_file(str(tmp_path / "full" / "policy" / "model.safetensors"))
+    b = load_file(str(tmp_path / "killed" / "policy" / "model.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert [h["loss"] for h in resumed.history] == [h["loss"] for h in full.history]
+
+
+def test_a_failure_while_saving_leaves_the_previous_checkpoint_loadable(demos, tmp_path, monkeypatch):
+    import bridgepolicy.train as train_mod
+
+    cfg = tiny(demos, tmp_path, steps=4, eval={"final": False})
+    original = train_mod.torch.save
+    count = {"n": 0}
+
+    def save_then_fail(obj, path, *a, **k):
+        count["n"] += 1
+        if count["n"] == 2:  # the second checkpoint (step 4) dies halfway through its state file
+            Path(path).write_bytes(b"partial")
+            raise OSError("disk full")
+        return original(obj, path, *a, **k)
+
+    monkeypatch.setattr(train_mod.torch, "save", save_then_fail)
+    with pytest.raises(OSError, match="disk full"):
+        train(cfg)
+    ckpt = latest_checkpoint(tmp_path)
+    assert ckpt.name == "step_0000002"
+    assert torch.load(ckpt / "training_state.pt", weights_only=True)["step"] == 2
+    assert load_trained(ckpt).name == "bridge"
+    monkeypatch.undo()
+    result = train(cfg, resume=True)  # and the run can go on from it
+    assert result.steps == 4
+
+
+def test_unknown_config_keys_name_the_close_matches(demos, tmp_path):
+    with pytest.raises(KeyError, match="did you mean 'batch_size'"):
+        preset("cpu", dataset=str(demos), batchsize=8)
+    with pytest.raises(KeyError, match="eval.episode.*did you mean 'episodes'"):
+        preset("cpu", eval={"episode": 3})
+    with pytest.raises(ValueError, match="unknown preset"):
+        preset("gpu")
+
+
+def test_resuming_with_another_head_or_another_shape_of_data_is_refused(demos, tmp_path):
+    train(tiny(demos, tmp_path, "bridge", steps=2, eval={"final": False}))
+    with pytest.raises(ValueError, match="another config or data shape"):
+        train(tiny(demos, tmp_path, "diffusion", steps=4, eval={"final": False}), resume=True)
+    d = load_dataset(demos)
+    eps = [{**d.episode(i), "state": d.episode(i)["state"][:, :5]} for i in range(2)]  # a 5-dim state
+    other = write_dataset(tmp_path / "other.zarr", eps, d.attrs)
+    with pytest.raises(ValueError, match="another config or data shape"):
+        train(tiny(other, tmp_path, "bridge", steps=4, eval={"final": False}), resume=True)
+
+
+def test_a_dataset_whose_action_dimension_differs_from_the_environment_is_refused(demos, tmp_path):
+    d = load_dataset(demos)
+    eps = [{**d.episode(i), "action": d.episode(i)["action"][:, :3]} for i in range(2)]
+    path = write_dataset(tmp_path / "3d.zarr", eps, d.attrs)
+    result = train(tiny(path, tmp_path / "run", steps=2, eval={"final": False}))
+    with pytest.raises(ValueError, match="acts in 3 dimensions.*MetaWorld's action is 4-dim"):
+        evaluate(result.policy, env_config_for(d.attrs), episodes=1)
+
+
+def test_wilson_interval_is_sound_at_the_extremes():
+    assert wilson_interval(0, 20)[0] == 0.0 and 0.1 < wilson_interval(0, 20)[1] < 0.2
+    lo, hi = wilson_interval(10, 20)
+    assert lo == pytest.approx(0.299, abs=1e-3) and hi == pytest.approx(0.701, abs=1e-3)
+    assert wilson_interval(20, 20)[1] == 1.0
+
+
+def _torchrun(args, nproc, env):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes", "1",
+           "--nproc_per_node", str(nproc), "-m", "bridgepolicy.cli", *args]
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+
+
+def test_two_processes_with_ddp_match_one_process_with_the_same_global_batch(demos, tmp_path):
+    """Regression head (no sampling noise), 4 steps of a global batch of 16: 2 x 8 under gloo vs 1 x 16."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    sets = ["--set", "batch_size=16", "--set", "warmup_steps=1", "--set", "progress=false", "--set", "threads=1",
+            "--set", "policy.unet.down_dims=[16,32]", "--set", "policy.unet.step_embed_dim=16"]
+    common = ["train", "--dataset", str(demos), "--head", "regression", "--steps", "4", "--no-eval", *sets]
+    one = _torchrun([*common, "--out", str(tmp_path / "one")], 1, env)
+    assert one.returncode == 0, one.stderr[-3000:]
+    two = _torchrun([*common, "--out", str(tmp_path / "two")], 2, env)
+    assert two.returncode == 0, two.stderr[-3000:]  # includes the check that both ranks hold the same EMA
+    a = load_file(str(tmp_path / "one" / "policy" / "model.safetensors"))
+    b = load_file(str(tmp_path / "two" / "policy" / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a if "normalizer" in k)
+    worst = max((a[k] - b[k]).abs().max().item() for k in a)
+    assert worst < 1e-5, worst
+    s = json.loads((tmp_path / "two" / "summary.json").read_text())
+    assert s["processes"] == 2 and s["steps"] == 4
+
+
+def test_the_run_job_writes_a_report_with_curve_success_and_rollouts(tmp_path, capsys):
+    from bridgepolicy.cli import main
+
+    args = ["run", "--task", "reach", "--episodes", "2", "--out", str(tmp_path), "--set", "steps=4",
+            "--set", "batch_size=16", "--set", "progress=false", "--set", "policy.unet.down_dims=[16,32]",
+            "--set", "eval.episodes=2", "--set", "eval.n_envs=2", "--set", "eval.env.max_episode_steps=30"]
+    assert main(args) == 0
+    assert "success" in capsys.readouterr().out
+    report = (tmp_path / "report.md").read_text()
+    assert "success rate" in report and "training_curve.png" in report and "rollout_00.gif" in report
+    assert (tmp_path / "training_curve.png").stat().st_size > 5_000
+    assert len(list((tmp_path / "train" / "eval").glob("rollout_*.gif"))) == 2
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["steps"] == 4 and summary["task"] == "reach" and summary["final_success_ci95"]
+    # a second run reuses the demonstrations and the finished training
+    assert main(args) == 0
