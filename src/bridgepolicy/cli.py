@@ -140,6 +140,33 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from bridgepolicy.bench import get_suite, run_suite
+
+    suite = get_suite(args.suite)
+    sweep = {}
+    for spec in args.sweep:
+        key, _, values = spec.partition("=")
+        sweep[key] = [json.loads(v) if v[:1].isdigit() or v[:1] in "-[{" else v for v in values.split(",")]
+    root = Path(args.root)
+    run_suite(suite, root / "results" / suite.name, root / "data", root / "runs", args.shard, sweep, args.limit)
+    return 0
+
+
+def _bench_report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from bridgepolicy.bench import get_suite
+    from bridgepolicy.bench_report import write_report
+
+    suite = get_suite(args.suite)
+    out = write_report(suite, Path(args.root) / "results" / suite.name, Path(args.out))
+    print(f"wrote {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bridgepolicy", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -201,6 +228,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="outputs/run")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="training config overrides")
     r.set_defaults(func=_run)
+    b = sub.add_parser("bench", help="run the missing cells of a benchmark suite (resumable, shardable)")
+    b.add_argument("--suite", default="cpu8")
+    b.add_argument("--shard", help="I/N: take the cells whose index modulo N is I")
+    b.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2", help="cross the cells with config values")
+    b.add_argument("--limit", type=int, help="run at most this many cells now")
+    b.add_argument("--root", default="benchmarks", help="results/, data/ and runs/ live here")
+    b.set_defaults(func=_bench)
+    br = sub.add_parser("bench-report", help="write docs/results.md from a suite's result files")
+    br.add_argument("--suite", default="cpu8")
+    br.add_argument("--root", default="benchmarks")
+    br.add_argument("--out", default="docs/results.md")
+    br.set_defaults(func=_bench_report)
     i = sub.add_parser("info", help="print the parameter count of every head and U-Net preset")
     i.set_defaults(func=_info)
     return parser

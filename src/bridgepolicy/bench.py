@@ -1,0 +1,221 @@
+"""Benchmark suites: every (task, method, seed) cell collected, trained, evaluated and stored as JSON.
+
+    bridgepolicy bench --suite cpu8 [--shard 0/3] [--sweep policy.lam=0.118,0.196,0.275]
+    bridgepolicy bench-report --suite cpu8
+
+A cell's result file is written once the cell is complete (atomically), and a cell whose file exists is
+skipped, so a suite runs piece by piece, and machines that take disjoint shares (``--shard i/n``) only
+need their result folders merged. Demonstrations are collected once per task and reused by every method
+and seed, so every head sees the same data.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import importlib.metadata
+import json
+import os
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+# A method is a head plus the overrides that make it the paper's baseline. Everything else is shared.
+METHODS: dict[str, dict[str, Any]] = {
+    "BridgePolicy": {"head": "bridge"},
+    "DP3": {"head": "diffusion"},
+    "Simple DP3": {"head": "diffusion", "policy": {"unet": "simple"}},
+    "FlowPolicy": {"head": "flow"},
+    "Regression": {"head": "regression"},
+}
+
+
+@dataclass
+class Suite:
+    name: str
+    tasks: tuple[str, ...]
+    methods: tuple[str, ...]
+    seeds: tuple[int, ...]
+    episodes: int = 10  # demonstrations per task
+    n_points: int = 256
+    preset: str = "cpu"
+    train: dict = field(default_factory=dict)  # TrainConfig overrides shared by every cell
+    description: str = ""
+
+
+SUITES: dict[str, Suite] = {
+    "cpu8": Suite(
+        name="cpu8",
+        tasks=("door-open", "dial-turn", "coffee-pull", "sweep-into", "assembly", "pick-place", "stick-pull",
+               "pick-place-wall"),
+        methods=("BridgePolicy", "DP3", "Simple DP3", "FlowPolicy"),
+        seeds=(0, 1, 2),
+        train=dict(steps=1000, batch_size=64, eval=dict(every_steps=500, episodes=20, n_envs=10)),
+        description="Two tasks from each difficulty group at CPU scale: 1000 steps, batch 64, 256 points, "
+                    "evaluated at step 500 and at the end (20 episodes each).",
+    ),
+    "smoke": Suite(
+        name="smoke",
+        tasks=("reach",),
+        methods=("BridgePolicy", "DP3"),
+        seeds=(0,),
+        episodes=2,
+        n_points=64,
+        train=dict(steps=4, batch_size=16, warmup_steps=1, checkpoint_every=1000,
+                   policy=dict(unet=dict(down_dims=[16, 32], step_embed_dim=16)),
+                   eval=dict(episodes=2, n_envs=2, env=dict(max_episode_steps=30))),
+        description="A seconds-long suite that exercises the machinery.",
+    ),
+}
+
+
+def get_suite(name: str) -> Suite:
+    if name not in SUITES:
+        raise ValueError(f"unknown suite {name!r}; expected one of {sorted(SUITES)}")
+    return SUITES[name]
+
+
+@dataclass(frozen=True)
+class Cell:
+    task: str
+    method: str
+    seed: int
+    sweep: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def id(self) -> str:
+        tag = "".join(f"__{k}={v}" for k, v in self.sweep)
+        return f"{self.task}__{self.method.replace(' ', '_')}__seed{self.seed}{tag}"
+
+
+def cells(suite: Suite, sweep: dict[str, list[Any]] | None = None) -> list[Cell]:
+    """Every cell of a suite, in a fixed order; ``sweep`` crosses them with config values."""
+    grid: list[tuple[tuple[str, Any], ...]] = [()]
+    for key, values in (sweep or {}).items():
+        grid = [g + ((key, v),) for g in grid for v in values]
+    return [Cell(t, m, s, g) for t in suite.tasks for m in suite.methods for s in suite.seeds for g in grid]
+
+
+def shard(all_cells: list[Cell], spec: str | None) -> list[Cell]:
+    """'i/n': the cells whose position modulo n is i."""
+    if not spec:
+        return all_cells
+    try:
+        i, n = (int(x) for x in spec.split("/"))
+        assert 0 <= i < n
+    except (ValueError, AssertionError):
+        raise ValueError(f"--shard must be I/N with 0 <= I < N, got {spec!r}") from None
+    return [c for k, c in enumerate(all_cells) if k % n == i]
+
+
+def _set_dotted(d: dict, key: str, value: Any) -> None:
+    *parents, leaf = key.split(".")
+    for p in parents:
+        d = d.setdefault(p, {})
+    d[leaf] = value
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+    return out
+
+
+def cell_overrides(suite: Suite, cell: Cell) -> dict[str, Any]:
+    method = copy.deepcopy(METHODS[cell.method])
+    overrides = _merge(suite.train, method)
+    for key, value in cell.sweep:
+        _set_dotted(overrides, key, value)
+    overrides["seed"] = cell.seed
+    return overrides
+
+
+def dataset_for(suite: Suite, task: str, data_dir: Path) -> Path:
+    """The task's demonstrations, collected on first use (seeds 0, 1, ...; deterministic)."""
+    from bridgepolicy.data.collect import CollectConfig, collect
+    from bridgepolicy.envs.metaworld import MetaWorldConfig
+
+    path = data_dir / f"{task}_{suite.episodes}ep_{suite.n_points}pts.zarr"
+    if not path.exists():
+        env = MetaWorldConfig(task=task, n_points=suite.n_points)
+        collect(CollectConfig(episodes=suite.episodes, env=env), out=path, progress=False)
+    return path
+
+
+def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_dir: Path) -> dict[str, Any]:
+    from bridgepolicy.train import preset, train
+
+    t0 = time.perf_counter()
+    data = dataset_for(suite, cell.task, data_dir)
+    overrides = cell_overrides(suite, cell)
+    config = preset(suite.preset, dataset=str(data), out=str(work_dir / cell.id), progress=False, **overrides)
+    result = train(config, resume=True)
+    summary = json.loads((Path(config.out) / "summary.json").read_text())
+    record = {
+        "suite": suite.name,
+        "cell": cell.id,
+        "task": cell.task,
+        "method": cell.method,
+        "seed": cell.seed,
+        "sweep": dict(cell.sweep),
+        "config": dataclasses.asdict(config),
+        "dataset": {"path": str(data), "episodes": suite.episodes, "n_points": suite.n_points},
+        "evaluations": summary["evaluations"],
+        "final_success_rate": summary["final_success_rate"],
+        "final_success_ci95": summary["final_success_ci95"],
+        "best5_success_rate": summary["best5_success_rate"],
+        "train_seconds": summary["train_seconds"],
+        "seconds_per_step": summary["seconds_per_step"],
+        "cell_seconds": round(time.perf_counter() - t0, 1),
+        "final_eval_seconds": result.final_eval["seconds"] if result.final_eval else None,
+        "versions": _versions(),
+        "git_commit": _git_commit(),
+        "machine": {"cpus": os.cpu_count()},
+    }
+    results_dir.mkdir(parents=True, exist_ok=True)
+    tmp = results_dir / f".{cell.id}.json.tmp"
+    tmp.write_text(json.dumps(record, indent=1))
+    os.replace(tmp, results_dir / f"{cell.id}.json")
+    return record
+
+
+def run_suite(
+    suite: Suite, results_dir: Path, data_dir: Path, work_dir: Path, shard_spec: str | None = None,
+    sweep: dict[str, list[Any]] | None = None, limit: int | None = None,
+) -> list[dict[str, Any]]:
+    """Run the suite's missing cells (this shard's share); returns the records made now."""
+    todo = [c for c in shard(cells(suite, sweep), shard_spec) if not (results_dir / f"{c.id}.json").exists()]
+    done = []
+    for k, cell in enumerate(todo[:limit] if limit else todo):
+        print(f"bench {suite.name}: cell {k + 1}/{len(todo)} {cell.id}", flush=True)
+        rec = run_cell(suite, cell, results_dir, data_dir, work_dir)
+        print(f"  final {rec['final_success_rate']:.2f}  best5 {rec['best5_success_rate']:.2f}  "
+              f"{rec['cell_seconds']:.0f} s", flush=True)
+        done.append(rec)
+    return done
+
+
+def load_results(results_dir: Path) -> list[dict[str, Any]]:
+    return [json.loads(p.read_text()) for p in sorted(Path(results_dir).glob("*.json"))]
+
+
+def _versions() -> dict[str, str]:
+    out = {}
+    for pkg in ("bridgepolicy", "torch", "metaworld", "mujoco", "diffusers", "numpy"):
+        try:
+            out[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def _git_commit() -> str | None:
+    try:
+        root = Path(__file__).resolve().parents[2]
+        return subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=5).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None

@@ -1,0 +1,116 @@
+"""Turn benchmark result files into docs/results.md and a plot, in the layout of the paper's tables."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bridgepolicy.bench import Suite, load_results
+from bridgepolicy.envs.tasks import DIFFICULTY, difficulty_of
+
+GROUP_TITLES = {"easy": "Easy", "medium": "Medium", "hard": "Hard", "very_hard": "Very Hard"}
+
+
+def paper_results() -> dict[str, dict[str, list[float]]]:
+    text = resources.files("bridgepolicy.data").joinpath("paper_results.json").read_text()
+    return json.loads(text)["tasks"]
+
+
+def _table(records: list[dict], metric: str) -> dict[str, dict[str, list[float]]]:
+    """method -> task -> values over seeds."""
+    t: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for r in records:
+        if r.get(metric) is not None:
+            t[r["method"]][r["task"]].append(r[metric])
+    return t
+
+
+def _fmt(values: list[float]) -> str:
+    if not values:
+        return "-"
+    return f"{np.mean(values):.2f}±{np.std(values):.2f} (n={len(values)})" if len(values) > 1 else f"{values[0]:.2f} (n=1)"
+
+
+def write_report(suite: Suite, results_dir: Path, out_md: Path) -> Path:
+    records = [r for r in load_results(results_dir) if r["suite"] == suite.name and not r["sweep"]]
+    paper = paper_results()
+    final, best = _table(records, "final_success_rate"), _table(records, "best5_success_rate")
+    n_cells = len(suite.tasks) * len(suite.methods) * len(suite.seeds)
+    lines = [
+        f"# Benchmark results: suite `{suite.name}`",
+        "",
+        suite.description,
+        "",
+        f"Cells done: {len(records)} of {n_cells} ({len(suite.tasks)} tasks x {len(suite.methods)} methods x "
+        f"{len(suite.seeds)} seeds). Made by `bridgepolicy bench --suite {suite.name}` and "
+        f"`bridgepolicy bench-report --suite {suite.name}`.",
+        "",
+        "## Protocol",
+        "",
+        f"- demonstrations: {suite.episodes} successful expert episodes per task (seeds from 0), "
+        f"{suite.n_points} points, shared by every method and seed;",
+        f"- training: preset `{suite.preset}` with {json.dumps(suite.train)}; every method gets the same data, "
+        "encoder, U-Net preset (Simple DP3 excepted), batch and steps;",
+        "- evaluation: 20 episodes from seeds 100000-100019; **final** is the last checkpoint's success, "
+        "**best** the mean of the best (up to 5) evaluations during training (the paper's best-5; optimistic);",
+        "- entries are mean ± std over seeds; the paper's numbers (3000 epochs, GPU scale) stand beside ours.",
+        "",
+    ]
+    groups: dict[str, list[str]] = defaultdict(list)
+    for task in suite.tasks:
+        groups[difficulty_of(task)].append(task)
+    for level in DIFFICULTY:
+        tasks = groups.get(level)
+        if not tasks:
+            continue
+        lines += [f"## MetaWorld {GROUP_TITLES[level]}", "", "| method | " + " | ".join(tasks) + " | group mean |",
+                  "|---" * (len(tasks) + 2) + "|"]
+        for method in suite.methods:
+            for label, table in (("final", final), ("best", best)):
+                cells = [_fmt(table[method][t]) for t in tasks]
+                means = [np.mean(table[method][t]) for t in tasks if table[method][t]]
+                group = f"{np.mean(means):.2f}" if len(means) == len(tasks) else "-"
+                lines.append(f"| {method} ({label}) | " + " | ".join(cells) + f" | {group} |")
+            ref = [paper.get(t, {}).get(method) for t in tasks]
+            if any(ref):
+                cells = [f"{v[0]:.2f}±{v[1]:.2f}" if v else "-" for v in ref]
+                group = f"{np.mean([v[0] for v in ref]):.2f}" if all(ref) else "-"
+                lines.append(f"| {method} (paper) | " + " | ".join(cells) + f" | {group} |")
+        lines.append("")
+    png = out_md.parent / "img" / f"results_{suite.name}.png"
+    if records:
+        _plot(suite, final, png)
+        lines += [f"![success per method and task](img/{png.name})", ""]
+    out_md.parent.mkdir(parents=True, exist_ok=True)
+    out_md.write_text("\n".join(lines) + "\n")
+    return out_md
+
+
+def _plot(suite: Suite, final: dict[str, dict[str, list[float]]], png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks, methods = list(suite.tasks), list(suite.methods)
+    width = 0.8 / len(methods)
+    fig, ax = plt.subplots(figsize=(max(8, 1.3 * len(tasks)), 4))
+    for i, m in enumerate(methods):
+        mean = [np.mean(final[m][t]) if final[m][t] else np.nan for t in tasks]
+        std = [np.std(final[m][t]) if final[m][t] else 0 for t in tasks]
+        ax.bar(np.arange(len(tasks)) + i * width, mean, width, yerr=std, capsize=2, label=m)
+    ax.set_xticks(np.arange(len(tasks)) + 0.4 - width / 2)
+    ax.set_xticklabels(tasks, rotation=30, ha="right")
+    ax.set_ylabel("final success rate")
+    ax.set_ylim(0, 1.05)
+    ax.legend(fontsize=8, ncol=len(methods))
+    ax.set_title(f"suite {suite.name}: mean ± std over seeds")
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=100)
+    plt.close(fig)

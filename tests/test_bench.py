@@ -1,0 +1,46 @@
+"""The benchmark runner and its report, on a seconds-long suite."""
+
+import json
+
+import pytest
+
+from bridgepolicy.bench import SUITES, cells, get_suite, run_suite, shard
+from bridgepolicy.bench_report import paper_results, write_report
+from bridgepolicy.cli import main
+
+
+def test_cells_cover_the_suite_and_shards_split_them_disjointly():
+    suite = get_suite("cpu8")
+    all_cells = cells(suite)
+    assert len(all_cells) == 8 * 4 * 3 and len({c.id for c in all_cells}) == 96
+    parts = [shard(all_cells, f"{i}/3") for i in range(3)]
+    assert sum(len(p) for p in parts) == 96 and not set(parts[0]) & set(parts[1])
+    swept = cells(suite, {"policy.lam": [0.1, 0.2]})
+    assert len(swept) == 192 and swept[0].id.endswith("__policy.lam=0.1")
+    with pytest.raises(ValueError, match="I/N"):
+        shard(all_cells, "3/3")
+
+
+def test_the_paper_numbers_are_there_for_every_task_of_the_cpu_suite():
+    paper = paper_results()
+    for task in SUITES["cpu8"].tasks:
+        assert {"BridgePolicy", "DP3", "Simple DP3", "FlowPolicy"} <= set(paper[task])
+    assert paper["door-open"]["BridgePolicy"] == [1.0, 0.0] and paper["door-open"]["DP3"] == [0.86, 0.01]
+
+
+def test_a_suite_runs_skips_finished_cells_and_reports(tmp_path, capsys):
+    root = tmp_path / "bench"
+    assert main(["bench", "--suite", "smoke", "--root", str(root)]) == 0
+    files = sorted((root / "results" / "smoke").glob("*.json"))
+    assert [f.name for f in files] == ["reach__BridgePolicy__seed0.json", "reach__DP3__seed0.json"]
+    rec = json.loads(files[0].read_text())
+    assert rec["method"] == "BridgePolicy" and rec["config"]["head"] == "bridge" and rec["config"]["steps"] == 4
+    assert 0 <= rec["final_success_rate"] <= 1 and rec["versions"]["torch"] == "2.13.0+cpu"
+    assert rec["dataset"]["episodes"] == 2 and rec["cell_seconds"] > 0
+    capsys.readouterr()
+    assert run_suite(get_suite("smoke"), root / "results" / "smoke", root / "data", root / "runs") == []  # all done
+    out = tmp_path / "docs" / "results.md"
+    assert main(["bench-report", "--suite", "smoke", "--root", str(root), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "MetaWorld Easy" in text and "BridgePolicy (final)" in text and "BridgePolicy (paper)" in text
+    assert "Cells done: 2 of 2" in text and (tmp_path / "docs" / "img" / "results_smoke.png").is_file()
