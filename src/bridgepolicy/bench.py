@@ -91,11 +91,12 @@ class Cell:
 
 
 def cells(suite: Suite, sweep: dict[str, list[Any]] | None = None) -> list[Cell]:
-    """Every cell of a suite, in a fixed order; ``sweep`` crosses them with config values."""
+    """Every cell of a suite, seed-major (a partial run holds whole comparisons of the first seeds);
+    ``sweep`` crosses them with config values."""
     grid: list[tuple[tuple[str, Any], ...]] = [()]
     for key, values in (sweep or {}).items():
         grid = [g + ((key, v),) for g in grid for v in values]
-    return [Cell(t, m, s, g) for t in suite.tasks for m in suite.methods for s in suite.seeds for g in grid]
+    return [Cell(t, m, s, g) for s in suite.seeds for t in suite.tasks for m in suite.methods for g in grid]
 
 
 def shard(all_cells: list[Cell], spec: str | None) -> list[Cell]:
