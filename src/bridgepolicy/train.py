@@ -230,6 +230,7 @@ def train(config: TrainConfig, resume: bool = False) -> TrainResult:
         (out / "train_config.json").write_text(json.dumps(to_dict(config), indent=2))
     bar = tqdm(total=total, initial=step, desc=f"train {config.head}", disable=not (config.progress and rank == 0))
     t0 = time.perf_counter()
+    eval_seconds = 0.0  # periodic evaluations, kept out of the training time
     epoch_order = None
     policy.train()
     while step < total:
@@ -255,10 +256,12 @@ def train(config: TrainConfig, resume: bool = False) -> TrainResult:
         bar.set_postfix(loss=f"{metrics['loss']:.4f}", epoch=epoch)
         periodic = config.eval.every_steps and step % config.eval.every_steps == 0 and step < total
         if periodic and rank == 0:
+            t_eval = time.perf_counter()
             ev = _evaluate(config, demos, _ema_policy(policy, ema, config), out / "evals" / f"step_{step:07d}", gifs=0)
             evaluations.append({"step": step, "success_rate": ev["success_rate"]})
             writer.log({"step": step, "eval/success_rate": ev["success_rate"]})
             policy.train()
+            eval_seconds += time.perf_counter() - t_eval
         if step % config.checkpoint_every == 0 or step == total:
             if rank == 0:
                 state = {
@@ -271,7 +274,7 @@ def train(config: TrainConfig, resume: bool = False) -> TrainResult:
             if world > 1:
                 dist.barrier()
     bar.close()
-    seconds = time.perf_counter() - t0
+    seconds = time.perf_counter() - t0 - eval_seconds
     final_policy = _ema_policy(policy, ema, config).eval()
     if world > 1:
         _check_replicas_agree(final_policy)
@@ -398,7 +401,7 @@ class _Logger:
 def load_trained(path: str | os.PathLike) -> Policy:
     """A policy from a run folder (its final policy), a checkpoint folder, or a policy folder."""
     path = Path(path)
-    for candidate in (path / "policy", path, ):
+    for candidate in (path / "policy", path):
         if (candidate / "config.json").is_file():
             return load_policy(candidate)
     ckpt = latest_checkpoint(path)
