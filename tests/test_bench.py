@@ -44,3 +44,21 @@ def test_a_suite_runs_skips_finished_cells_and_reports(tmp_path, capsys):
     text = out.read_text()
     assert "MetaWorld Easy" in text and "BridgePolicy (final)" in text and "BridgePolicy (paper)" in text
     assert "Cells done: 2 of 2" in text and (tmp_path / "docs" / "img" / "results_smoke.png").is_file()
+    # the table's numbers are the files' numbers
+    for f in files:
+        r = json.loads(f.read_text())
+        row = next(line for line in text.splitlines() if line.startswith(f"| {r['method']} (final)"))
+        assert f"| {r['final_success_rate']:.2f} (n=1) |" in row
+
+
+def test_results_from_two_machines_merge_into_one_report(tmp_path):
+    a, b = tmp_path / "machine_a", tmp_path / "machine_b"
+    assert main(["bench", "--suite", "smoke", "--shard", "0/2", "--root", str(a)]) == 0
+    assert main(["bench", "--suite", "smoke", "--shard", "1/2", "--root", str(b)]) == 0
+    assert [p.name for p in (a / "results" / "smoke").glob("*.json")] == ["reach__BridgePolicy__seed0.json"]
+    assert [p.name for p in (b / "results" / "smoke").glob("*.json")] == ["reach__DP3__seed0.json"]
+    out = tmp_path / "results.md"
+    dirs = [str(a / "results" / "smoke"), str(b / "results" / "smoke")]
+    assert main(["bench-report", "--suite", "smoke", "--results", *dirs, "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "Cells done: 2 of 2" in text and "| DP3 (final) |" in text and "| BridgePolicy (final) |" in text

@@ -36,8 +36,21 @@ def _fmt(values: list[float]) -> str:
     return f"{np.mean(values):.2f}±{np.std(values):.2f} (n={len(values)})" if len(values) > 1 else f"{values[0]:.2f} (n=1)"
 
 
-def write_report(suite: Suite, results_dir: Path, out_md: Path) -> Path:
-    records = [r for r in load_results(results_dir) if r["suite"] == suite.name and not r["sweep"]]
+def merged_results(suite: Suite, results_dirs: list[Path]) -> list[dict[str, Any]]:
+    """The suite's (unswept) records from several folders, e.g. one per machine; a cell found in more
+    than one folder counts once (the first folder wins)."""
+    seen: dict[str, dict[str, Any]] = {}
+    for d in results_dirs:
+        for r in load_results(d):
+            if r["suite"] == suite.name and not r["sweep"]:
+                seen.setdefault(r["cell"], r)
+    return list(seen.values())
+
+
+def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) -> Path:
+    if isinstance(results_dirs, (str, Path)):
+        results_dirs = [Path(results_dirs)]
+    records = merged_results(suite, results_dirs)
     paper = paper_results()
     final, best = _table(records, "final_success_rate"), _table(records, "best5_success_rate")
     n_cells = len(suite.tasks) * len(suite.methods) * len(suite.seeds)

@@ -162,7 +162,8 @@ def _bench_report(args: argparse.Namespace) -> int:
     from bridgepolicy.bench_report import write_report
 
     suite = get_suite(args.suite)
-    out = write_report(suite, Path(args.root) / "results" / suite.name, Path(args.out))
+    dirs = [Path(d) for d in args.results] if args.results else [Path(args.root) / "results" / suite.name]
+    out = write_report(suite, dirs, Path(args.out))
     print(f"wrote {out}")
     return 0
 
@@ -238,6 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     br = sub.add_parser("bench-report", help="write docs/results.md from a suite's result files")
     br.add_argument("--suite", default="cpu8")
     br.add_argument("--root", default="benchmarks")
+    br.add_argument("--results", nargs="+", help="result folders to merge (default: ROOT/results/SUITE)")
     br.add_argument("--out", default="docs/results.md")
     br.set_defaults(func=_bench_report)
     i = sub.add_parser("info", help="print the parameter count of every head and U-Net preset")

@@ -1,0 +1,216 @@
+"""Speed figures for docs/performance.md: inference latency, the sampler's overhead over its floor,
+training throughput by stage, environment steps and evaluation episodes per minute.
+
+    .venv/bin/python benchmarks/performance.py [--presets cpu simple paper] [--out docs/performance.md]
+
+The floor of a sampler is the cost of the encoder (and, for the bridge, the aligner) plus NFE forward
+passes of the U-Net at the same batch, measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bridgepolicy.policies import make_policy
+
+HEADS = ("bridge", "diffusion", "flow", "regression")
+
+
+def timed(fn, reps: int, warmup: int = 2) -> float:
+    """Median seconds of fn() over reps calls."""
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return float(np.median(out))
+
+
+def fake_obs(B: int, n_points: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "observation.state": torch.randn(B, 2, 9, generator=g),
+        "observation.point_cloud": torch.randn(B, 2, n_points, 3, generator=g),
+        "action": torch.randn(B, 8, 4, generator=g),
+    }
+
+
+def policy_for(head: str, preset: str, n_points: int):
+    torch.manual_seed(0)
+    p = make_policy(head, unet=preset, n_points=n_points)
+    p.fit_normalizer(fake_obs(64, n_points, seed=1))
+    return p.eval()
+
+
+def nfe_of(p) -> int:
+    """U-Net passes per chunk."""
+    if p.name == "diffusion":
+        return p.config.num_inference_steps
+    return 1 if p.name == "regression" else p.config.nfe
+
+
+@torch.inference_mode()
+def inference_rows(presets: list[str], n_points: int) -> list[str]:
+    rows = []
+    for preset in presets:
+        for B in (1, 20):
+            reps = 5 if preset == "paper" else 20
+            for head in HEADS:
+                p = policy_for(head, preset, n_points)
+                obs = fake_obs(B, n_points)
+                gen = torch.Generator().manual_seed(0)
+                total = timed(lambda: p.predict_action_chunk(obs, gen), reps)
+                prepared = p._prepare_obs(obs, stacked=True)
+                cond = p.encoder(prepared["point_cloud"], prepared["state"])
+                x = torch.randn(B, 8, 4)
+                t = torch.zeros(B, dtype=torch.long)
+                enc = timed(lambda: p.encoder(prepared["point_cloud"], prepared["state"]), reps)
+                unet_in = torch.cat([x, x], -1) if getattr(p.config, "aT_as_input", False) else x
+                unet = timed(lambda: p.unet(unet_in, t, cond), reps)
+                aligner = timed(lambda: p.aligner(prepared["point_cloud"], prepared["state"]), reps) if head == "bridge" else 0.0
+                nfe = nfe_of(p)
+                floor = enc + aligner + nfe * unet
+                rows.append(
+                    f"| {preset} | {B} | {head} | {nfe} | {total * 1e3:.1f} | {enc * 1e3:.1f} | {aligner * 1e3:.1f} | "
+                    f"{unet * 1e3:.2f} | {floor * 1e3:.1f} | {100 * (total - floor) / floor:+.1f}% |"
+                )
+                print(rows[-1], flush=True)
+    return rows
+
+
+def training_rows(presets: list[str], n_points: int, batch: int) -> list[str]:
+    from bridgepolicy.data.dataset import Demonstrations, WindowDataset
+
+    rng = np.random.default_rng(0)
+    T = 1000
+    demos = Demonstrations(
+        {"point_cloud": rng.normal(size=(T, n_points, 3)).astype(np.float32),
+         "state": rng.normal(size=(T, 9)).astype(np.float32), "action": rng.normal(size=(T, 4)).astype(np.float32)},
+        np.array([250, 500, 750, 1000]), {},
+    )
+    ds = WindowDataset(demos)
+    rows = []
+    for preset in presets:
+        reps = 3 if preset == "paper" else 10
+        for head in ("bridge", "diffusion"):
+            p = policy_for(head, preset, n_points).train()
+            opt = torch.optim.AdamW(p.parameters(), lr=1e-4)
+            idx = np.arange(batch)
+            data = timed(lambda: ds.batch(idx), reps)
+            b = ds.batch(idx)
+
+            def step():
+                loss, _ = p(b)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+
+            full = timed(step, reps)
+            prepared = p._prepare_obs(b, stacked=True)
+
+            def enc_fb():
+                p.zero_grad(set_to_none=True)
+                p.encoder(prepared["point_cloud"], prepared["state"]).sum().backward()
+
+            enc = timed(enc_fb, reps)
+            cond = p.encoder(prepared["point_cloud"], prepared["state"]).detach()
+            x = torch.randn(batch, 8, 4)
+            t = torch.randint(0, 100, (batch,))
+
+            def unet_fb():
+                p.zero_grad(set_to_none=True)
+                p.unet(x, t, cond).sum().backward()
+
+            unet = timed(unet_fb, reps)
+            loss, _ = p(b)
+            loss.backward()
+            optim = timed(opt.step, reps)
+            rest = full - enc - unet - optim
+            rows.append(
+                f"| {preset} | {head} | {batch} | {batch / (full + data):.0f} | {data * 1e3:.1f} ({100 * data / (full + data):.1f}%) "
+                f"| {enc * 1e3:.0f} | {unet * 1e3:.0f} | {optim * 1e3:.0f} | {rest * 1e3:.0f} | {(full + data) * 1e3:.0f} |"
+            )
+            print(rows[-1], flush=True)
+    return rows
+
+
+def env_rows(episodes: int) -> list[str]:
+    from bridgepolicy.envs.metaworld import MetaWorldConfig, make_env
+    from bridgepolicy.evaluate import evaluate
+
+    env = make_env("door-open", n_points=256)
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).uniform(-1, 1, (200, 4))
+    t0 = time.perf_counter()
+    for a in actions:
+        env.step(a)
+    steps_per_s = len(actions) / (time.perf_counter() - t0)
+    env.close()
+    p = policy_for("bridge", "cpu", 256)
+    cfg = MetaWorldConfig(task="door-open", n_points=256, max_episode_steps=100)
+    rows = [f"| door-open, 256 points, random actions | env steps/s | {steps_per_s:.0f} |"]
+    for n_envs in (1, episodes):
+        r = evaluate(p, cfg, episodes=episodes, n_envs=n_envs, progress=False)
+        rows.append(f"| {episodes} episodes of 100 steps, untrained bridge (cpu), n_envs={n_envs} | episodes/min | "
+                    f"{60 * episodes / r['seconds']:.1f} |")
+        print(rows[-1], flush=True)
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--presets", nargs="+", default=["cpu", "simple", "paper"])
+    ap.add_argument("--points", type=int, default=512)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--out", default="docs/performance.md")
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
+    inf = inference_rows(args.presets, args.points)
+    tr = training_rows(args.presets, args.points, args.batch)
+    env = env_rows(args.episodes)
+    text = f"""# Performance
+
+Machine: {cpu}, {torch.get_num_threads()} threads, torch {torch.__version__}, float32, no GPU.
+Made by `.venv/bin/python benchmarks/performance.py --presets {' '.join(args.presets)} --points {args.points}`
+(medians; untrained weights, which do not change the cost).
+
+## Inference: `predict_action_chunk`
+
+Floor = encoder + aligner (bridge only) + NFE x one U-Net forward, each timed alone at the same batch.
+Overhead = total over the floor: the sampler's own arithmetic, normalisation and validation.
+
+| U-Net | batch | head | NFE | total ms | encoder ms | aligner ms | U-Net ms (one pass) | floor ms | overhead |
+|---|---|---|---|---|---|---|---|---|---|
+{chr(10).join(inf)}
+
+## Training throughput (batch {args.batch}, {args.points} points, fwd + bwd + AdamW)
+
+Encoder and U-Net are each timed as forward + backward alone; "other" is the rest of a step (the head's
+target, loss, aligner, normalisation).
+
+| U-Net | head | batch | samples/s | data loading ms (share) | encoder ms | U-Net ms | optimizer ms | other ms | step ms |
+|---|---|---|---|---|---|---|---|---|---|
+{chr(10).join(tr)}
+
+## Environment and evaluation
+
+| what | unit | value |
+|---|---|---|
+{chr(10).join(env)}
+"""
+    Path(args.out).write_text(text)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
