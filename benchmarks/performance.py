@@ -142,6 +142,25 @@ def training_rows(presets: list[str], n_points: int, batch: int) -> list[str]:
     return rows
 
 
+def bf16_encoder(n_points: int, batch: int) -> str:
+    """The point encoder's forward + backward in float32 and under bfloat16 autocast, same inputs."""
+    from bridgepolicy.networks.encoders import ObservationEncoder
+
+    torch.manual_seed(0)
+    enc = ObservationEncoder(9, 3, 2)
+    pc, st = torch.rand(batch, 2, n_points, 3) * 2 - 1, torch.rand(batch, 2, 9) * 2 - 1
+
+    def fb(bf16: bool):
+        enc.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = enc(pc, st)
+        out.float().sum().backward()
+
+    f32, bf16 = timed(lambda: fb(False), 10), timed(lambda: fb(True), 10)
+    return (f"point encoder forward + backward, batch {batch} x 2 clouds x {n_points} points: float32 "
+            f"{f32 * 1e3:.0f} ms, bfloat16 autocast {bf16 * 1e3:.0f} ms ({f32 / bf16:.2f}x)")
+
+
 def env_rows(episodes: int) -> list[str]:
     from bridgepolicy.envs.metaworld import MetaWorldConfig, make_env
     from bridgepolicy.evaluate import evaluate
@@ -172,12 +191,17 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--out", default="docs/performance.md")
+    ap.add_argument("--bf16-only", action="store_true", help="print only the bfloat16 encoder comparison")
     args = ap.parse_args()
     torch.set_num_threads(2)
+    if args.bf16_only:
+        print(bf16_encoder(args.points, args.batch))
+        return
     cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
     inf = inference_rows(args.presets, args.points)
     tr = training_rows(args.presets, args.points, args.batch)
     env = env_rows(args.episodes)
+    bf16 = bf16_encoder(args.points, args.batch)
     text = f"""# Performance
 
 Machine: {cpu}, {torch.get_num_threads()} threads, torch {torch.__version__}, float32, no GPU.
@@ -207,6 +231,10 @@ target, loss, aligner, normalisation).
 | what | unit | value |
 |---|---|---|
 {chr(10).join(env)}
+
+## Lower precision
+
+{bf16}
 """
     Path(args.out).write_text(text)
     print(f"wrote {args.out}")
