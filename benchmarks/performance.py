@@ -59,28 +59,43 @@ def nfe_of(p) -> int:
 
 @torch.inference_mode()
 def inference_rows(presets: list[str], n_points: int) -> list[str]:
+    """Total and floor are timed alternately in every repetition (this machine's speed drifts); the
+    overhead is the median over repetitions of total / floor - 1."""
     rows = []
     for preset in presets:
         for B in (1, 20):
-            reps = 5 if preset == "paper" else 20
+            reps = 7 if preset == "paper" else 40
             for head in HEADS:
                 p = policy_for(head, preset, n_points)
                 obs = fake_obs(B, n_points)
                 gen = torch.Generator().manual_seed(0)
-                total = timed(lambda: p.predict_action_chunk(obs, gen), reps)
                 prepared = p._prepare_obs(obs, stacked=True)
                 cond = p.encoder(prepared["point_cloud"], prepared["state"])
                 x = torch.randn(B, 8, 4)
                 t = torch.zeros(B, dtype=torch.long)
-                enc = timed(lambda: p.encoder(prepared["point_cloud"], prepared["state"]), reps)
                 unet_in = torch.cat([x, x], -1) if getattr(p.config, "aT_as_input", False) else x
-                unet = timed(lambda: p.unet(unet_in, t, cond), reps)
-                aligner = timed(lambda: p.aligner(prepared["point_cloud"], prepared["state"]), reps) if head == "bridge" else 0.0
                 nfe = nfe_of(p)
-                floor = enc + aligner + nfe * unet
+                parts = {
+                    "total": lambda: p.predict_action_chunk(obs, gen),
+                    "encoder": lambda: p.encoder(prepared["point_cloud"], prepared["state"]),
+                    "aligner": (lambda: p.aligner(prepared["point_cloud"], prepared["state"])) if head == "bridge" else None,
+                    "unet": lambda: [p.unet(unet_in, t, cond) for _ in range(nfe)],
+                }
+                times = {k: [] for k, f in parts.items() if f is not None}
+                for rep in range(reps + 2):
+                    for k in times:
+                        t0 = time.perf_counter()
+                        parts[k]()
+                        if rep >= 2:  # the first two are warm-up
+                            times[k].append(time.perf_counter() - t0)
+                T = {k: np.array(v) for k, v in times.items()}
+                floor = T["encoder"] + T.get("aligner", 0) + T["unet"]
+                over = np.median(T["total"] / floor - 1)
+                med = {k: float(np.median(v)) * 1e3 for k, v in T.items()}
                 rows.append(
-                    f"| {preset} | {B} | {head} | {nfe} | {total * 1e3:.1f} | {enc * 1e3:.1f} | {aligner * 1e3:.1f} | "
-                    f"{unet * 1e3:.2f} | {floor * 1e3:.1f} | {100 * (total - floor) / floor:+.1f}% |"
+                    f"| {preset} | {B} | {head} | {nfe} | {med['total']:.1f} | {med['encoder']:.1f} | "
+                    f"{med.get('aligner', 0.0):.1f} | {med['unet'] / nfe:.2f} | {float(np.median(floor)) * 1e3:.1f} | "
+                    f"{100 * over:+.1f}% |"
                 )
                 print(rows[-1], flush=True)
     return rows
@@ -191,11 +206,15 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--out", default="docs/performance.md")
+    ap.add_argument("--inference-only", action="store_true", help="print only the inference table's rows")
     ap.add_argument("--bf16-only", action="store_true", help="print only the bfloat16 encoder comparison")
     args = ap.parse_args()
     torch.set_num_threads(2)
     if args.bf16_only:
         print(bf16_encoder(args.points, args.batch))
+        return
+    if args.inference_only:
+        inference_rows(args.presets, args.points)
         return
     cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
     inf = inference_rows(args.presets, args.points)
@@ -210,8 +229,9 @@ Made by `.venv/bin/python benchmarks/performance.py --presets {' '.join(args.pre
 
 ## Inference: `predict_action_chunk`
 
-Floor = encoder + aligner (bridge only) + NFE x one U-Net forward, each timed alone at the same batch.
-Overhead = total over the floor: the sampler's own arithmetic, normalisation and validation.
+Floor = encoder + aligner (bridge only) + NFE U-Net forward passes, timed at the same batch in the same
+repetition as the total. Overhead = median over repetitions of total / floor - 1: the sampler's own
+arithmetic and noise, normalisation and input checks.
 
 | U-Net | batch | head | NFE | total ms | encoder ms | aligner ms | U-Net ms (one pass) | floor ms | overhead |
 |---|---|---|---|---|---|---|---|---|---|
@@ -236,7 +256,11 @@ target, loss, aligner, normalisation).
 
 {bf16}
 """
-    Path(args.out).write_text(text)
+    out = Path(args.out)
+    marker = "## Reading the figures"  # the hand-written reading of the figures is kept across reruns
+    if out.exists() and marker in out.read_text():
+        text += "\n" + out.read_text()[out.read_text().index(marker):]
+    out.write_text(text)
     print(f"wrote {args.out}")
 
 

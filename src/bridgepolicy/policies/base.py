@@ -142,7 +142,7 @@ class Policy(nn.Module):
         cond = self.encoder(obs["point_cloud"], obs["state"])
         return self.compute_loss(action, cond, obs)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict_action_chunk(
         self, obs: dict[str, Any], generator: torch.Generator | None = None
     ) -> torch.Tensor:
@@ -152,7 +152,7 @@ class Policy(nn.Module):
         chunk = self.generate(cond, prepared, generator)
         return self.normalizer.unnormalize("action", chunk)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def select_action(self, obs: dict[str, Any], generator: torch.Generator | None = None) -> torch.Tensor:
         """One action (B, Da) per call. Single-step observations fill a history of n_obs_steps (the first
         is repeated until it is full, as DP3's dataset pads episode starts); stacked ones replace it."""
