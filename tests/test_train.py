@@ -203,3 +203,17 @@ def test_the_run_job_writes_a_report_with_curve_success_and_rollouts(tmp_path, c
     assert summary["steps"] == 4 and summary["task"] == "reach" and summary["final_success_ci95"]
     # a second run reuses the demonstrations and the finished training
     assert main(args) == 0
+
+
+def test_the_eval_command_evaluates_a_run_in_the_environment_of_its_data(demos, tmp_path, capsys):
+    from bridgepolicy.cli import main
+
+    train(tiny(demos, tmp_path / "run", "regression", steps=2, eval={"final": False}))
+    out = tmp_path / "eval"
+    args = ["eval", str(tmp_path / "run"), "--episodes", "2", "--envs", "2", "--set", "max_episode_steps=20",
+            "--gifs", "1", "--out", str(out)]
+    assert main(args) == 0
+    assert "reach: success" in capsys.readouterr().out  # the task recorded in the run's dataset
+    result = json.loads((out / "eval.json").read_text())
+    assert result["task"] == "reach" and result["episodes"] == 2 and (out / "rollout_00.gif").is_file()
+    assert main(["eval", str(tmp_path / "nothing")]) == 2

@@ -108,14 +108,20 @@ def _eval(args: argparse.Namespace) -> int:
     from bridgepolicy.evaluate import env_config_for, evaluate
     from bridgepolicy.train import load_trained
 
+    from pathlib import Path
+
+    from bridgepolicy.data.dataset import load_dataset
+
     policy = load_trained(args.checkpoint)
     env = _parse_sets(args.set)
     if args.task:
         env["task"] = args.task
-    if args.dataset:
-        from bridgepolicy.data.dataset import load_dataset
-
-        env_cfg = env_config_for(load_dataset(args.dataset, keys=["action"]).attrs, env)
+    dataset = args.dataset
+    for cfg_file in (Path(args.checkpoint) / "train_config.json", Path(args.checkpoint) / "policy" / "train_config.json"):
+        if dataset is None and cfg_file.is_file():
+            dataset = json.loads(cfg_file.read_text()).get("dataset") or None  # the run's own data
+    if dataset:
+        env_cfg = env_config_for(load_dataset(dataset, keys=["action"]).attrs, env)
     else:
         env_cfg = from_dict(MetaWorldConfig, {"n_points": policy.config.n_points, **env})
     result = evaluate(policy, env_cfg, args.episodes, args.envs, args.seed, gifs=args.gifs, out=args.out)
@@ -211,8 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=_train)
     e = sub.add_parser("eval", help="roll out a trained policy in MetaWorld and report its success rate")
     e.add_argument("checkpoint", help="a run folder, a checkpoint folder or a policy folder")
-    e.add_argument("--task", help="default: the task of --dataset, else door-open")
-    e.add_argument("--dataset", help="evaluate in the environment this dataset was collected in")
+    e.add_argument("--task", help="default: the task of the run's dataset (or of --dataset)")
+    e.add_argument("--dataset", help="evaluate in the environment this dataset was collected in "
+                                     "(default: the dataset the run was trained on)")
     e.add_argument("--episodes", type=int, default=20)
     e.add_argument("--envs", type=int, default=10, help="environments stepped in lockstep")
     e.add_argument("--seed", type=int, default=100_000)
