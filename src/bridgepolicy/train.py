@@ -38,6 +38,7 @@ from bridgepolicy.policies.base import load_policy
 @dataclass
 class EvalSettings:
     every_steps: int = 0  # periodic evaluation during training; 0 = only the final one
+    every_epochs: int = 0  # the same in epochs (the paper: every 200 epochs); used when every_steps is 0
     episodes: int = 20
     n_envs: int = 10
     seed: int = 100_000  # evaluation seeds are seed, seed + 1, ...; demonstrations use 0, 1, ...
@@ -82,7 +83,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu": dict(steps=1000, batch_size=64, lr=1e-4, warmup_steps=100, checkpoint_every=250,
                 policy=dict(unet="cpu")),
     "paper": dict(epochs=3000, batch_size=256, lr=1e-4, weight_decay=1e-6, warmup_steps=500, checkpoint_every=5000,
-                  policy=dict(unet="paper", horizon=8, n_obs_steps=2, n_action_steps=4)),
+                  policy=dict(unet="paper", horizon=8, n_obs_steps=2, n_action_steps=4),
+                  eval=dict(every_epochs=200, episodes=20)),
 }
 
 
@@ -208,6 +210,7 @@ def train(config: TrainConfig, resume: bool = False) -> TrainResult:
         raise ValueError(f"the dataset has {len(dataset)} training windows, fewer than batch_size {config.batch_size}")
     steps_per_epoch = len(dataset) // config.batch_size
     total = config.epochs * steps_per_epoch if config.epochs else config.steps
+    eval_every = config.eval.every_steps or config.eval.every_epochs * steps_per_epoch
 
     opt = torch.optim.AdamW(policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay)
     from diffusers.optimization import get_scheduler
@@ -254,7 +257,7 @@ def train(config: TrainConfig, resume: bool = False) -> TrainResult:
             writer.log(metrics)
         bar.update(1)
         bar.set_postfix(loss=f"{metrics['loss']:.4f}", epoch=epoch)
-        periodic = config.eval.every_steps and step % config.eval.every_steps == 0 and step < total
+        periodic = eval_every and step % eval_every == 0 and step < total
         if periodic and rank == 0:
             t_eval = time.perf_counter()
             ev = _evaluate(config, demos, _ema_policy(policy, ema, config), out / "evals" / f"step_{step:07d}", gifs=0)
