@@ -5,7 +5,7 @@ import json
 import pytest
 
 from bridgepolicy.bench import SUITES, cells, get_suite, run_suite, shard
-from bridgepolicy.bench_report import paper_results, write_report
+from bridgepolicy.bench_report import paper_results
 from bridgepolicy.cli import main
 
 

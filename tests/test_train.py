@@ -80,7 +80,6 @@ def test_once_frozen_the_aligner_of_the_ema_policy_is_the_frozen_aligner(demos, 
 def test_a_killed_run_resumes_to_the_same_weights_as_an_uninterrupted_one(demos, tmp_path, monkeypatch):
     steps = 6
     full = train(tiny(demos, tmp_path / "full", steps=steps, eval={"final": False}))
-    calls = {"n": 0}
     original = BridgePolicy.on_train_step
 
     def killed_after_step_3(self, step, total):

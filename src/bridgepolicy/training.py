@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import torch
 from diffusers.optimization import get_scheduler
@@ -18,7 +18,6 @@ def fit(
     weight_decay: float = 1e-6,
     warmup_steps: int = 500,
     betas: tuple[float, float] = (0.95, 0.999),
-    log_every: int = 0,
     progress: Callable[[int, dict[str, float]], None] | None = None,
 ) -> list[dict[str, float]]:
     """Take ``steps`` gradient steps on batches from ``next_batch()``; returns the per-step metrics."""
@@ -38,8 +37,3 @@ def fit(
             progress(step, metrics)
     policy.eval()
     return history
-
-
-def batches(make: Callable[[], dict[str, Any]]) -> Iterator[dict[str, Any]]:
-    while True:
-        yield make()
