@@ -44,6 +44,9 @@ def test_a_suite_runs_skips_finished_cells_and_reports(tmp_path, capsys):
     text = out.read_text()
     assert "MetaWorld Easy" in text and "BridgePolicy (final)" in text and "BridgePolicy (paper)" in text
     assert "Cells done: 2 of 2" in text and (tmp_path / "docs" / "img" / "results_smoke.png").is_file()
+    assert "## Where BridgePolicy does not win" in text
+    b, d = (json.loads(f.read_text())["final_success_rate"] for f in files)
+    assert (f"- reach: DP3 {'ties' if d == b else 'beats'} BridgePolicy" in text) == (d >= b)
     # the table's numbers are the files' numbers
     for f in files:
         r = json.loads(f.read_text())

@@ -95,6 +95,7 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
                 group = f"{np.mean([v[0] for v in ref]):.2f}" if all(ref) else "-"
                 lines.append(f"| {method} (paper) | " + " | ".join(cells) + f" | {group} |")
         lines.append("")
+    lines += _verdicts(suite, final)
     png = out_md.parent / "img" / f"results_{suite.name}.png"
     if records:
         _plot(suite, final, png)
@@ -102,6 +103,30 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
     out_md.parent.mkdir(parents=True, exist_ok=True)
     out_md.write_text("\n".join(lines) + "\n")
     return out_md
+
+
+def _verdicts(suite: Suite, final: dict[str, dict[str, list[float]]], ours: str = "BridgePolicy") -> list[str]:
+    """Every (task, baseline) where BridgePolicy's final success is not above the baseline's, said plainly."""
+    if ours not in suite.methods:
+        return []
+    out = ["## Where BridgePolicy does not win (final success, mean over the seeds done)", ""]
+    found = False
+    for task in suite.tasks:
+        if not final[ours][task]:
+            continue
+        mine = float(np.mean(final[ours][task]))
+        for other in suite.methods:
+            if other == ours or not final[other][task]:
+                continue
+            theirs = float(np.mean(final[other][task]))
+            if theirs >= mine:
+                found = True
+                verb = "ties" if theirs == mine else "beats"
+                out.append(f"- {task}: {other} {verb} BridgePolicy ({theirs:.2f} vs {mine:.2f}, "
+                           f"{len(final[other][task])} and {len(final[ours][task])} seeds)")
+    if not found:
+        out.append("- nowhere among the cells done so far")
+    return out + [""]
 
 
 def _plot(suite: Suite, final: dict[str, dict[str, list[float]]], png: Path) -> None:
