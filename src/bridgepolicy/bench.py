@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bridgepolicy.configs import set_dotted
+
 # A method is a head plus the overrides that make it the paper's baseline. Everything else is shared.
 METHODS: dict[str, dict[str, Any]] = {
     "BridgePolicy": {"head": "bridge"},
@@ -111,13 +113,6 @@ def shard(all_cells: list[Cell], spec: str | None) -> list[Cell]:
     return [c for k, c in enumerate(all_cells) if k % n == i]
 
 
-def _set_dotted(d: dict, key: str, value: Any) -> None:
-    *parents, leaf = key.split(".")
-    for p in parents:
-        d = d.setdefault(p, {})
-    d[leaf] = value
-
-
 def _merge(base: dict, extra: dict) -> dict:
     out = copy.deepcopy(base)
     for k, v in extra.items():
@@ -129,7 +124,7 @@ def cell_overrides(suite: Suite, cell: Cell) -> dict[str, Any]:
     method = copy.deepcopy(METHODS[cell.method])
     overrides = _merge(suite.train, method)
     for key, value in cell.sweep:
-        _set_dotted(overrides, key, value)
+        set_dotted(overrides, key, value)
     overrides["seed"] = cell.seed
     return overrides
 

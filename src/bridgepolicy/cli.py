@@ -71,6 +71,8 @@ def _show(args: argparse.Namespace) -> int:
 
 def _parse_sets(pairs: list[str]) -> dict:
     """--set a.b=value pairs -> nested dict; values parse as JSON when they can (numbers, lists, true)."""
+    from bridgepolicy.configs import set_dotted
+
     out: dict = {}
     for pair in pairs:
         if "=" not in pair:
@@ -80,11 +82,7 @@ def _parse_sets(pairs: list[str]) -> dict:
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
-        node = out
-        *parents, leaf = key.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = value
+        set_dotted(out, key, value)
     return out
 
 

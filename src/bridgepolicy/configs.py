@@ -56,3 +56,11 @@ def replace(config: C, **overrides: Any) -> C:
         if key not in merged:
             from_dict(type(config), {key: None})  # raises the helpful KeyError
     return dataclasses.replace(config, **overrides)
+
+
+def set_dotted(d: dict, key: str, value: Any) -> None:
+    """d["a"]["b"] = value for key "a.b", creating the inner dicts."""
+    *parents, leaf = key.split(".")
+    for p in parents:
+        d = d.setdefault(p, {})
+    d[leaf] = value
