@@ -45,6 +45,7 @@ class Suite:
     preset: str = "cpu"
     train: dict = field(default_factory=dict)  # TrainConfig overrides shared by every cell
     description: str = ""
+    kind: str = "table"  # "table": the paper's per-task tables; "curve": success against training steps
 
 
 SUITES: dict[str, Suite] = {
@@ -57,6 +58,16 @@ SUITES: dict[str, Suite] = {
         train=dict(steps=1000, batch_size=64, eval=dict(every_steps=500, episodes=20, n_envs=10)),
         description="Two tasks from each difficulty group at CPU scale: 1000 steps, batch 64, 256 points, "
                     "evaluated at step 500 and at the end (20 episodes each).",
+    ),
+    "curve": Suite(
+        name="curve",
+        tasks=("dial-turn",),
+        methods=("BridgePolicy", "DP3", "Simple DP3", "FlowPolicy"),
+        seeds=(0,),
+        train=dict(steps=3000, batch_size=64, eval=dict(every_steps=500, episodes=20, n_envs=10)),
+        description="The learning curve behind cpu8's budget: the cpu8 protocol on dial-turn, trained for "
+                    "3000 steps and evaluated every 500 (20 episodes each).",
+        kind="curve",
     ),
     "smoke": Suite(
         name="smoke",

@@ -47,10 +47,16 @@ def merged_results(suite: Suite, results_dirs: list[Path]) -> list[dict[str, Any
     return list(seen.values())
 
 
+def default_report_path(suite: Suite) -> Path:
+    return Path("docs/learning-curve.md" if suite.kind == "curve" else "docs/results.md")
+
+
 def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) -> Path:
     if isinstance(results_dirs, (str, Path)):
         results_dirs = [Path(results_dirs)]
     records = merged_results(suite, results_dirs)
+    if suite.kind == "curve":
+        return _write_curve(suite, records, out_md)
     paper = paper_results()
     final, best = _table(records, "final_success_rate"), _table(records, "best5_success_rate")
     n_cells = len(suite.tasks) * len(suite.methods) * len(suite.seeds)
@@ -148,6 +154,70 @@ def _plot(suite: Suite, final: dict[str, dict[str, list[float]]], png: Path) -> 
     ax.set_ylim(0, 1.05)
     ax.legend(fontsize=8, ncol=len(methods))
     ax.set_title(f"suite {suite.name}: mean ± std over seeds")
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
+def curve_points(record: dict[str, Any]) -> list[tuple[int, float]]:
+    """(step, success) of a cell: its periodic evaluations, then the final one at the last step."""
+    pts = [(int(e["step"]), float(e["success_rate"])) for e in record["evaluations"]]
+    if record.get("final_success_rate") is not None:
+        pts.append((int(record["config"]["steps"]), float(record["final_success_rate"])))
+    return pts
+
+
+def _write_curve(suite: Suite, records: list[dict[str, Any]], out_md: Path) -> Path:
+    """Success against training steps, one row per method (mean over the seeds done)."""
+    curves: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for r in records:
+        for step, rate in curve_points(r):
+            curves[r["method"]][step].append(rate)
+    steps = sorted({s for c in curves.values() for s in c})
+    n_cells = len(suite.tasks) * len(suite.methods) * len(suite.seeds)
+    lines = [
+        f"# Learning curve: suite `{suite.name}`", "", suite.description, "",
+        f"Cells done: {len(records)} of {n_cells}. Made by `bridgepolicy bench --suite {suite.name}` and "
+        f"`bridgepolicy bench-report --suite {suite.name}`. Task: {', '.join(suite.tasks)}; "
+        f"{suite.episodes} demonstrations, {suite.n_points} points, preset `{suite.preset}` with "
+        f"{json.dumps(suite.train)}. The learning rate follows one cosine schedule over the whole run, so "
+        "the success at step 1000 here is not that of a 1000-step run.", "",
+        "Success rate (20 episodes, seeds 100000-100019) of the EMA policy at each evaluation:", "",
+        "| method | " + " | ".join(f"step {s}" for s in steps) + " |", "|---" * (len(steps) + 1) + "|",
+    ]
+    for method in suite.methods:
+        if method in curves:
+            row = [f"{np.mean(curves[method][s]):.2f}" if curves[method][s] else "-" for s in steps]
+            lines.append(f"| {method} | " + " | ".join(row) + " |")
+    lines.append("")
+    if records:
+        png = out_md.parent / "img" / f"curve_{suite.name}.png"
+        _plot_curve(suite, curves, png)
+        lines += [f"![success against training steps](img/{png.name})", ""]
+    out_md.parent.mkdir(parents=True, exist_ok=True)
+    out_md.write_text("\n".join(lines) + "\n")
+    return out_md
+
+
+def _plot_curve(suite: Suite, curves: dict[str, dict[int, list[float]]], png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for method in suite.methods:
+        if method not in curves:
+            continue
+        steps = sorted(curves[method])
+        ax.plot(steps, [np.mean(curves[method][s]) for s in steps], marker="o", label=method)
+    ax.set_xlabel("gradient steps")
+    ax.set_ylabel("success rate (20 episodes)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"{', '.join(suite.tasks)}: success against training steps")
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=100)

@@ -163,12 +163,69 @@ def _bench_report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from bridgepolicy.bench import get_suite
-    from bridgepolicy.bench_report import write_report
+    from bridgepolicy.bench_report import default_report_path, write_report
 
     suite = get_suite(args.suite)
     dirs = [Path(d) for d in args.results] if args.results else [Path(args.root) / "results" / suite.name]
-    out = write_report(suite, dirs, Path(args.out))
+    out = write_report(suite, dirs, Path(args.out) if args.out else default_report_path(suite))
     print(f"wrote {out}")
+    return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import logging
+
+    import torch
+
+    from bridgepolicy.serving import PolicyServer, ServerConfig
+    from bridgepolicy.train import load_trained
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    policy = load_trained(args.checkpoint).to(args.device)
+    config = ServerConfig(host=args.host, port=args.port, max_message_bytes=int(args.max_message_mb * 2**20),
+                          max_batch=args.max_batch, warmup=args.warmup, log_every=args.log_every)
+    server = PolicyServer(policy, config)
+    if args.warmup:
+        times = server.warmup()
+        print(f"warmup: {len(times)} inferences, " + ", ".join(f"{t:.0f}" for t in times) + " ms", flush=True)
+    m = server.metadata
+    print(f"serving {m['policy']} (state {m['state_dim']}, {m['n_obs_steps']} obs steps, {m['n_points']} points "
+          f"-> {m['horizon']} x {m['action_dim']} actions) on ws://{args.host}:{args.port}", flush=True)
+    server.serve_forever()
+    return 0
+
+
+def _cloud(args: argparse.Namespace) -> int:
+    import time
+    from pathlib import Path
+
+    import numpy as np
+
+    from bridgepolicy import viz
+    from bridgepolicy.camera import DepthCamera, load_calibration, read_frame, read_rgb
+
+    overrides = {"n_points": args.n_points} if args.n_points else {}
+    calib = load_calibration(args.calibration, **overrides)
+    frame = read_frame(args.frame)
+    colors = read_rgb(args.rgb) if args.rgb else frame.get("rgb")
+    camera = DepthCamera(calib)
+    t0 = time.perf_counter()
+    cloud = camera.cloud(depth=frame.get("depth"), points=frame.get("points"), colors=colors)
+    ms = (time.perf_counter() - t0) * 1e3
+    base, _ = camera.base_points(depth=frame.get("depth"), points=frame.get("points"))
+    shape = (frame.get("depth") if "depth" in frame else frame["points"]).shape
+    print(f"{args.frame}: {shape[0]} x {shape[1]} frame, {len(base)} valid readings -> {len(cloud)} points "
+          f"({cloud.shape[1]} channels) in the base frame, {ms:.0f} ms")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.save(out, cloud)
+    print(f"wrote {out}")
+    if args.picture:
+        box = (np.asarray(calib.crop_low), np.asarray(calib.crop_high))
+        png = viz.draw([viz.Frame(cloud, None, Path(args.frame).name, full_cloud=base, crop=box)], args.picture)
+        print(f"wrote {png}")
     return 0
 
 
@@ -245,8 +302,28 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--suite", default="cpu8")
     br.add_argument("--root", default="benchmarks")
     br.add_argument("--results", nargs="+", help="result folders to merge (default: ROOT/results/SUITE)")
-    br.add_argument("--out", default="docs/results.md")
+    br.add_argument("--out", help="report to write (default: docs/results.md; docs/learning-curve.md for a curve)")
     br.set_defaults(func=_bench_report)
+    sv = sub.add_parser("serve", help="serve a trained policy over WebSocket (msgpack) to a robot's control loop")
+    sv.add_argument("checkpoint", help="a run folder, a checkpoint folder or a policy folder")
+    sv.add_argument("--host", default="127.0.0.1")
+    sv.add_argument("--port", type=int, default=8765)
+    sv.add_argument("--warmup", type=int, default=3, help="inferences to run before accepting requests")
+    sv.add_argument("--device", default="cpu")
+    sv.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    sv.add_argument("--max-message-mb", type=float, default=16.0, help="larger requests are answered with an error")
+    sv.add_argument("--max-batch", type=int, default=64)
+    sv.add_argument("--log-every", type=int, default=100, help="log latency percentiles every N requests")
+    sv.set_defaults(func=_serve)
+    cl = sub.add_parser("cloud", help="turn a saved camera frame into the policy's point cloud (base frame)")
+    cl.add_argument("frame", help=".npy depth (H, W) or organised cloud (H, W, 3+), .npz (depth/points, rgb), "
+                                  "or a 16-bit .png depth image")
+    cl.add_argument("--calibration", required=True, help="YAML or JSON file: intrinsics, cam_to_base, crop box")
+    cl.add_argument("--rgb", help="a colour image registered to the depth (.png or (H, W, 3) uint8 .npy)")
+    cl.add_argument("--n-points", type=int, help="override the calibration file's n_points")
+    cl.add_argument("--out", default="outputs/cloud.npy")
+    cl.add_argument("--picture", help="also draw the cloud (PNG) with the crop box")
+    cl.set_defaults(func=_cloud)
     i = sub.add_parser("info", help="print the parameter count of every head and U-Net preset")
     i.set_defaults(func=_info)
     return parser

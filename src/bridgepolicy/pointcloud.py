@@ -53,22 +53,35 @@ def check_rigid(T: np.ndarray, name: str = "extrinsics") -> np.ndarray:
     return T
 
 
-def depth_to_points(depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray) -> np.ndarray:
-    """Unproject a metric depth image (H, W) (distance along the optical axis) to world points (H*W, 3).
+def pixel_rays(K: np.ndarray, height: int, width: int, pixel_center: float = 0.5) -> np.ndarray:
+    """Camera-frame points at unit depth for every pixel, (H * W, 3), in the OpenGL convention (z = -1).
 
-    The pixel centre of (u, v) is (u + 0.5, v + 0.5); rows grow downwards, so camera y = -(v - cy) / fy.
+    ``pixel_center`` is where a pixel's centre lies relative to its integer index: 0.5 for MuJoCo's
+    renderer (cx = W / 2 is the image's middle), 0.0 for OpenCV-calibrated cameras (cx indexes a pixel).
     """
     K = check_intrinsics(K)
-    T = check_rigid(cam_to_world, "cam_to_world")
+    u, v = np.meshgrid(np.arange(width) + pixel_center, np.arange(height) + pixel_center)
+    y = (v - K[1, 2]) / K[1, 1]
+    x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    return np.stack([x, -y, -np.ones_like(x)], axis=-1).reshape(-1, 3)
+
+
+def depth_to_points(depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray, pixel_center: float = 0.5) -> np.ndarray:
+    """Unproject a metric depth image (H, W) (distance along the optical axis) to world points (H*W, 3).
+
+    Rows grow downwards, so camera y = -(v - cy) / fy; see ``pixel_rays`` for ``pixel_center``.
+    """
     depth = np.asarray(depth, dtype=np.float64)
     if depth.ndim != 2:
         raise ValueError(f"depth must be an (H, W) image, got shape {depth.shape}")
-    H, W = depth.shape
-    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    x = (u - K[0, 2] - K[0, 1] * (v - K[1, 2]) / K[1, 1]) / K[0, 0] * depth
-    y = -(v - K[1, 2]) / K[1, 1] * depth
-    cam = np.stack([x, y, -depth], axis=-1).reshape(-1, 3)
-    return cam @ T[:3, :3].T + T[:3, 3]
+    rays = pixel_rays(K, *depth.shape, pixel_center=pixel_center)
+    return transform_points(rays * depth.reshape(-1, 1), cam_to_world, "cam_to_world")
+
+
+def transform_points(points: np.ndarray, T: np.ndarray, name: str = "transform") -> np.ndarray:
+    """Apply a 4x4 rigid transform to (M, 3) points."""
+    T = check_rigid(T, name)
+    return points @ T[:3, :3].T + T[:3, 3]
 
 
 def crop(points: np.ndarray, low, high, extra: np.ndarray | None = None):

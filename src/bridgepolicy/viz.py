@@ -16,7 +16,7 @@ import numpy as np
 @dataclass
 class Frame:
     point_cloud: np.ndarray  # (N, 3 or 6)
-    gripper: np.ndarray  # (3,)
+    gripper: np.ndarray | None  # (3,); None where no robot state goes with the cloud
     title: str
     image: np.ndarray | None = None  # (H, W, 3) uint8
     full_cloud: np.ndarray | None = None  # (M, 3), before cropping
@@ -51,7 +51,8 @@ def draw(frames: list[Frame], out: str | Path, suptitle: str = "") -> Path:
         color = pc[:, 3:6].clip(0, 1) if pc.shape[1] >= 6 else pc[:, 2]
         ax = fig.add_subplot(len(frames), cols, r * cols + c + 1, projection="3d")
         ax.scatter(pc[:, 0], pc[:, 1], pc[:, 2], c=color, s=2, cmap="viridis")
-        ax.scatter(*f.gripper, c="red", marker="*", s=150, depthshade=False)
+        if f.gripper is not None:
+            ax.scatter(*f.gripper, c="red", marker="*", s=150, depthshade=False)
         ax.set_title(f"{f.title}: {len(pc)} points (3-D)")
         ax.set_xlabel("x")
         ax.set_ylabel("y")
@@ -63,7 +64,8 @@ def draw(frames: list[Frame], out: str | Path, suptitle: str = "") -> Path:
             near = f.full_cloud[np.all((f.full_cloud > lo - 0.25) & (f.full_cloud < hi + 0.25), axis=1)]
             ax.scatter(near[:, 0], near[:, 1], c="0.85", s=1, label="removed by the crop")
         ax.scatter(pc[:, 0], pc[:, 1], c=color, s=3, cmap="viridis", label="kept and sampled")
-        ax.plot(*f.gripper[:2], "r*", ms=14, label="gripper (state)")
+        if f.gripper is not None:
+            ax.plot(*f.gripper[:2], "r*", ms=14, label="gripper (state)")
         if f.crop is not None:
             lo, hi = f.crop
             ax.plot([lo[0], hi[0], hi[0], lo[0], lo[0]], [lo[1], lo[1], hi[1], hi[1], lo[1]], "k--", lw=1, label="crop box")

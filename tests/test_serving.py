@@ -1,0 +1,179 @@
+"""The policy server over a real loopback socket: exact actions, concurrency, and bad messages."""
+
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+from conftest import small_policy
+
+from bridgepolicy.policies import load_policy
+from bridgepolicy.serving import PolicyClient, PolicyServer, ServerConfig, ServerError, pack, unpack
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt") / "policy"
+    small_policy("bridge").save_pretrained(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def server(checkpoint):
+    srv = PolicyServer(load_policy(checkpoint), ServerConfig(port=0, max_message_bytes=200_000, max_batch=8))
+    with srv:
+        yield srv
+
+
+def _url(server):
+    return f"ws://127.0.0.1:{server.port}"
+
+
+def _obs(seed=0, batch=None, n=64):
+    rng = np.random.default_rng(seed)
+    lead = () if batch is None else (batch,)
+    return {
+        "observation.state": rng.standard_normal((*lead, 2, 9)).astype(np.float32),
+        "observation.point_cloud": rng.standard_normal((*lead, 2, n, 3)).astype(np.float32),
+    }
+
+
+def test_arrays_survive_pack_and_unpack_with_dtype_and_shape():
+    msg = {"a": np.arange(12, dtype=np.float64).reshape(3, 4), "b": np.zeros((0, 2), np.float32), "n": 3}
+    out = unpack(pack(msg))
+    assert out["a"].dtype == np.float64 and out["a"].shape == (3, 4) and np.array_equal(out["a"], msg["a"])
+    assert out["b"].shape == (0, 2) and out["n"] == 3
+
+
+def test_served_actions_equal_the_policy_called_directly_with_the_same_seed(server, checkpoint):
+    policy = load_policy(checkpoint)
+    obs = _obs(seed=1)
+    direct = policy.predict_action_chunk(
+        {k: torch.from_numpy(v[None]) for k, v in obs.items()}, torch.Generator().manual_seed(7)
+    )[0].numpy()
+    lo, hi = server.action_low, server.action_high
+    expected = np.clip(direct, lo, hi)
+    with PolicyClient(_url(server)) as client:
+        assert client.metadata["n_obs_steps"] == 2 and client.metadata["action_dim"] == 4
+        reply = client.infer(obs, seed=7)
+        again = client.infer(obs, seed=7)
+        other = client.infer(obs, seed=8)
+        raw = client.infer(obs, seed=7, clip=False)
+    assert reply["action"].shape == (8, 4) and reply["action"].dtype == np.float32
+    np.testing.assert_allclose(reply["action"], expected, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(reply["action"], again["action"])
+    assert not np.allclose(reply["action"], other["action"])
+    # clipping is reported: the count of values moved, and a warning when there are any
+    n_out = int(np.count_nonzero((direct < lo) | (direct > hi)))
+    assert reply["clipped"] == n_out
+    assert ("warning" in reply) == (n_out > 0)
+    np.testing.assert_allclose(raw["action"], direct, atol=1e-6)
+    assert raw["clipped"] == 0
+    assert reply["timing"]["infer_ms"] > 0 and reply["timing"]["total_ms"] >= reply["timing"]["infer_ms"]
+
+
+def test_batched_requests_give_one_chunk_per_observation(server):
+    with PolicyClient(_url(server)) as client:
+        reply = client.infer(_obs(seed=2, batch=3), seed=0)
+    assert reply["action"].shape == (3, 8, 4)
+
+
+def test_concurrent_clients_lose_no_request(server):
+    clients, per_client = 4, 6
+    latencies, answered, failures = [], [], []
+
+    def worker(k):
+        try:
+            with PolicyClient(_url(server)) as client:
+                for i in range(per_client):
+                    t0 = time.perf_counter()
+                    reply = client.infer(_obs(seed=100 * k + i), seed=i)
+                    latencies.append((time.perf_counter() - t0) * 1e3)
+                    answered.append((k, reply["id"]))
+                    assert reply["action"].shape == (8, 4)
+        except Exception as e:  # collected and asserted below
+            failures.append(repr(e))
+
+    before = server.stats()["requests"]
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert failures == []
+    # every client got each of its request ids back, in order
+    for k in range(clients):
+        assert [i for c, i in answered if c == k] == list(range(per_client))
+    p50, p99 = np.percentile(latencies, [50, 99])
+    print(f"{clients} clients x {per_client} requests: p50 {p50:.1f} ms, p99 {p99:.1f} ms")
+    assert 0 < p50 <= p99
+    with PolicyClient(_url(server)) as client:
+        stats = client.stats()
+    assert stats["requests"] - before == clients * per_client
+    assert stats["p50_ms"] <= stats["p99_ms"]
+
+
+@pytest.mark.parametrize(
+    "make_message, expected",
+    [
+        (lambda o: pack({**o, "observation.state": o["observation.state"][:, :5]}), "must have shape"),
+        (lambda o: pack({**o, "observation.point_cloud": np.full((2, 64, 3), np.nan, np.float32)}), "NaN or inf"),
+        (lambda o: pack({"observation.state": o["observation.state"]}), "missing key"),
+        (lambda o: pack({**o, "observation.state": o["observation.state"].astype(np.int32)}), "float32 or float64"),
+        (lambda o: pack({**o, "pad": np.zeros(60_000, np.float32)}), "over the limit"),
+        (lambda o: b"\xc1 this is not msgpack", "not valid msgpack"),
+        (lambda o: pack({**o, "extra": 1}), "unknown keys"),
+        (lambda o: pack([1, 2, 3]), "must be a msgpack map"),
+        (lambda o: "a text frame", "binary msgpack"),
+        (lambda o: pack({**o, "seed": -1}), "non-negative integer"),
+        (lambda o: pack({**o, "observation.point_cloud": np.zeros((2, 65, 3), np.float32)}), "N<=64"),
+        (lambda o: msgpack.packb({"observation.state": {b"__ndarray__": True, b"data": b"abc", b"dtype": "<f4",
+                                                        b"shape": [2, 9]}}, use_bin_type=True), "malformed array"),
+    ],
+    ids=["wrong-shape", "nan", "missing-key", "wrong-dtype", "oversized", "not-msgpack", "unknown-key",
+         "not-a-map", "text-frame", "bad-seed", "too-many-points", "truncated-array"],
+)
+def test_a_malformed_message_gets_a_clear_error_and_the_server_keeps_serving(server, make_message, expected):
+    obs = _obs(seed=3)
+    with PolicyClient(_url(server)) as client:
+        reply = client.send_raw(make_message(obs))
+        assert expected in reply["error"], reply
+        # the same connection still serves a good request
+        good = client.infer(obs, seed=0)
+        assert good["action"].shape == (8, 4)
+
+
+def test_the_client_raises_the_servers_error(server):
+    with PolicyClient(_url(server)) as client:
+        with pytest.raises(ServerError, match="must have shape"):
+            client.infer({"observation.state": np.zeros((3, 9), np.float32),
+                          "observation.point_cloud": np.zeros((2, 64, 3), np.float32)})
+
+
+def test_act_keeps_a_history_and_asks_for_a_chunk_every_n_action_steps(server, checkpoint):
+    rng = np.random.default_rng(5)
+    frames = [(rng.standard_normal(9).astype(np.float32), rng.standard_normal((64, 3)).astype(np.float32))
+              for _ in range(5)]
+    with PolicyClient(_url(server)) as client:
+        before = client.stats()["requests"]
+        actions = [client.act(s, pc, seed=0) for s, pc in frames]
+        after = client.stats()["requests"]
+    assert after - before == 2  # steps 0 and 4 (n_action_steps = 4)
+    # the first chunk came from the first frame repeated as its history, as Policy.select_action does
+    policy = load_policy(checkpoint)
+    obs = {"observation.state": torch.from_numpy(np.stack([frames[0][0]] * 2)[None]),
+           "observation.point_cloud": torch.from_numpy(np.stack([frames[0][1]] * 2)[None])}
+    chunk = policy.predict_action_chunk(obs, torch.Generator().manual_seed(0))[0].numpy()
+    chunk = np.clip(chunk, policy.normalizer.action_min.numpy(), policy.normalizer.action_max.numpy())
+    np.testing.assert_allclose(np.stack(actions[:4]), chunk[1:5], atol=1e-6)
+
+
+def test_warmup_runs_inferences_and_an_unfitted_policy_is_refused(checkpoint):
+    srv = PolicyServer(load_policy(checkpoint), ServerConfig(port=0, warmup=2))
+    assert len(srv.warmup()) == 2
+    from bridgepolicy.policies import make_policy
+
+    with pytest.raises(ValueError, match="not fitted"):
+        PolicyServer(make_policy("bridge", n_points=64))
