@@ -102,3 +102,10 @@ def test_too_few_points_are_repeated_with_a_warning_or_refused():
         pcl.farthest_point_sample(pts, 12, on_few="error")
     with pytest.raises(ValueError, match="kept no points"):
         pcl.farthest_point_sample(np.zeros((0, 3)), 12)
+
+
+@pytest.mark.parametrize("m", [3, 40, 127, 129])
+def test_bucket_sampling_works_on_clouds_smaller_than_its_tree(m):
+    pts = np.random.default_rng(0).uniform(size=(m, 3))
+    idx = pcl.farthest_point_sample(pts, m - 1, "bucket")
+    assert len(np.unique(idx)) == m - 1

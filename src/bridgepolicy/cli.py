@@ -229,6 +229,35 @@ def _cloud(args: argparse.Namespace) -> int:
     return 0
 
 
+def _convert(args: argparse.Namespace) -> int:
+    from bridgepolicy.data.convert import CloudOptions, convert
+
+    cloud = CloudOptions(n_points=args.n_points, xyz_only=args.xyz_only,
+                         crop_low=tuple(args.crop_low) if args.crop_low else None,
+                         crop_high=tuple(args.crop_high) if args.crop_high else None)
+    options: dict = {}
+    if args.format == "dp3":
+        options["keep_images"] = args.keep_images
+    elif args.format == "robomimic":
+        options.update(point_cloud_key=args.point_cloud_key or "point_cloud", filter_key=args.filter_key)
+        if args.state_keys:
+            options["state_keys"] = args.state_keys
+    else:
+        options.update(point_cloud_key=args.point_cloud_key or "observation.point_cloud")
+        if args.state_keys:
+            if len(args.state_keys) != 1:
+                raise ValueError("a LeRobot dataset's state is one column: give one --state-keys name")
+            options["state_key"] = args.state_keys[0]
+    for flag, value in (("--keep-images", args.keep_images and args.format != "dp3"),
+                        ("--filter-key", args.filter_key and args.format != "robomimic")):
+        if value:
+            raise ValueError(f"{flag} applies to other source formats than {args.format}")
+    report = convert(args.format, args.source, args.out, cloud, overwrite=args.overwrite, **options)
+    print(report.summary())
+    print(f"wrote {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bridgepolicy", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -304,6 +333,22 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--results", nargs="+", help="result folders to merge (default: ROOT/results/SUITE)")
     br.add_argument("--out", help="report to write (default: docs/results.md; docs/learning-curve.md for a curve)")
     br.set_defaults(func=_bench_report)
+    cv = sub.add_parser("convert", help="convert recorded demonstrations (DP3 zarr, robomimic HDF5, LeRobot) to a dataset")
+    cv.add_argument("format", choices=["dp3", "robomimic", "lerobot"])
+    cv.add_argument("source", help="the DP3 .zarr folder, the robomimic .hdf5 file or the LeRobot dataset folder")
+    cv.add_argument("--out", required=True, help="path of the zarr dataset to write")
+    cv.add_argument("--n-points", type=int, help="farthest-point sample every cloud to this many points")
+    cv.add_argument("--xyz-only", action="store_true", help="drop the clouds' colour channels")
+    cv.add_argument("--crop-low", type=float, nargs=3, metavar=("X", "Y", "Z"), help="crop box, in the cloud's frame")
+    cv.add_argument("--crop-high", type=float, nargs=3, metavar=("X", "Y", "Z"))
+    cv.add_argument("--state-keys", nargs="+", help="robomimic: obs keys concatenated into the state "
+                                                    "(default robot0_eef_pos robot0_eef_quat robot0_gripper_qpos); "
+                                                    "lerobot: the state column (default observation.state)")
+    cv.add_argument("--point-cloud-key", help="robomimic obs key / LeRobot column of the clouds")
+    cv.add_argument("--filter-key", help="robomimic: convert only the demos of mask/FILTER_KEY (e.g. train)")
+    cv.add_argument("--keep-images", action="store_true", help="dp3: also copy data/img and data/depth")
+    cv.add_argument("--overwrite", action="store_true")
+    cv.set_defaults(func=_convert)
     sv = sub.add_parser("serve", help="serve a trained policy over WebSocket (msgpack) to a robot's control loop")
     sv.add_argument("checkpoint", help="a run folder, a checkpoint folder or a policy folder")
     sv.add_argument("--host", default="127.0.0.1")

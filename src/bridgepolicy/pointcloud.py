@@ -116,7 +116,8 @@ def farthest_point_sample(points: np.ndarray, n: int, method: str = "bucket", on
         return np.arange(n)
     xyz = np.ascontiguousarray(points[:, :3], dtype=np.float32)
     if method == "bucket":
-        return np.asarray(fpsample.bucket_fps_kdline_sampling(xyz, n, h=7, start_idx=0), dtype=np.int64)
+        h = min(7, int(np.log2(m)))  # the KD-tree's height; its buckets (2**h) may not outnumber the points
+        return np.asarray(fpsample.bucket_fps_kdline_sampling(xyz, n, h=h, start_idx=0), dtype=np.int64)
     if method == "exact":
         return np.asarray(fpsample.fps_sampling(xyz, n, start_idx=0), dtype=np.int64)
     raise ValueError(f"unknown FPS method {method!r}; expected one of {FPS_METHODS}")

@@ -200,6 +200,13 @@ def train(config: TrainConfig, resume: bool = False) -> TrainResult:
     ckpt_dir = out / "checkpoints"
 
     demos = load_dataset(config.dataset)
+    simulated = "env" in demos.attrs or "task" in demos.attrs or "task" in config.eval.env
+    if not simulated and (config.eval.final or config.eval.every_steps or config.eval.every_epochs):
+        if rank == 0:
+            print(f"train: {config.dataset} records no simulator task (recorded on a robot?): no evaluations; "
+                  "set eval.env.task to evaluate in MetaWorld", flush=True)
+        config = dataclasses.replace(
+            config, eval=dataclasses.replace(config.eval, final=False, every_steps=0, every_epochs=0))
     train_eps, _ = split_episodes(demos.n_episodes, config.val_ratio, config.seed)
     dataset = WindowDataset(demos, episodes=train_eps, **_window_args(config))
     torch.manual_seed(config.seed)  # identical initial weights on every rank
