@@ -177,3 +177,30 @@ def test_warmup_runs_inferences_and_an_unfitted_policy_is_refused(checkpoint):
 
     with pytest.raises(ValueError, match="not fitted"):
         PolicyServer(make_policy("bridge", n_points=64))
+
+
+def test_the_serve_command_answers_on_its_port_and_stops_on_ctrl_c(checkpoint):
+    import signal
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "bridgepolicy.cli", "serve", str(checkpoint), "--port", str(port),
+                             "--warmup", "2"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("serving"):
+                break
+        assert lines and lines[-1].startswith("serving bridge"), lines
+        assert any(line.startswith("warmup: 2 inferences") for line in lines)
+        with PolicyClient(f"ws://127.0.0.1:{port}") as client:
+            reply = client.infer(_obs(seed=4), seed=3)
+            assert reply["action"].shape == (8, 4) and reply["timing"]["queue_ms"] >= 0
+    finally:
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(30) == 0

@@ -15,14 +15,20 @@ a map {"__ndarray__": True, "data": bytes, "dtype": str, "shape": [...]}):
 * a request ``{"command": "stats"}`` returns the latency percentiles of the requests served so far;
 * a bad request gets ``{"error": "..."}`` naming what was wrong; the connection stays open.
 
-Requests from any number of connections are served one inference at a time (one model in memory).
+Requests from any number of connections are served one inference at a time (one model in memory), all
+on one thread: ``serve_forever`` runs them on the thread that calls it (the main thread for ``bridgepolicy
+serve``), ``start`` on a thread of its own. Keeping torch's work on one thread matters on small CPUs: once
+a thread has run torch's OpenMP pool, a second thread's pool competes with its spinning workers (on two
+cores, a cpu-preset inference measured 38 ms on the thread that built the model and 115 ms on another).
 """
 
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import contextlib
 import logging
+import queue
 import threading
 import time
 from dataclasses import dataclass
@@ -133,8 +139,12 @@ class PolicyServer:
             "max_message_bytes": self.config.max_message_bytes,
             "max_batch": self.config.max_batch,
         }
-        self._lock = threading.Lock()  # one inference at a time
+        self._lock = threading.Lock()  # one inference at a time when no inference thread runs
         self._stats_lock = threading.Lock()
+        self._jobs: queue.Queue = queue.Queue()
+        self._inference_thread: threading.Thread | None = None
+        self._looping = False
+        self._stop = threading.Event()
         self._latency_ms: collections.deque = collections.deque(maxlen=10_000)
         self.requests = 0
         self.errors = 0
@@ -160,11 +170,7 @@ class PolicyServer:
                 return pack({"stats": self.stats(), "id": req_id})
             obs, batched, seed, clip = self._validate(request)
             t1 = time.perf_counter()
-            generator = torch.Generator(device=self.policy.device).manual_seed(seed) if seed is not None else None
-            with self._lock:
-                t2 = time.perf_counter()
-                chunk = self.policy.predict_action_chunk(obs, generator).cpu().numpy()
-                t3 = time.perf_counter()
+            chunk, queue_ms, infer_ms = self._run(obs, seed)
             n_clipped = 0
             if clip:
                 clipped = np.clip(chunk, self.action_low, self.action_high)
@@ -178,8 +184,8 @@ class PolicyServer:
             if n_clipped:
                 reply["warning"] = f"{n_clipped} action values fell outside the training range and were clipped"
             total = (time.perf_counter() - t0) * 1e3
-            reply["timing"] = {"decode_ms": (t1 - t0) * 1e3, "queue_ms": (t2 - t1) * 1e3,
-                               "infer_ms": (t3 - t2) * 1e3, "total_ms": total}
+            reply["timing"] = {"decode_ms": (t1 - t0) * 1e3, "queue_ms": queue_ms, "infer_ms": infer_ms,
+                               "total_ms": total}
             self._record(total)
             return pack(reply)
         except (ProtocolError, ValueError, TypeError, KeyError) as e:
@@ -191,6 +197,43 @@ class PolicyServer:
         with self._stats_lock:
             self.errors += 1
         return pack({"error": text, "id": req_id if isinstance(req_id, (int, str)) else None})
+
+    def _infer(self, obs: dict[str, np.ndarray], seed: int | None) -> np.ndarray:
+        generator = torch.Generator(device=self.policy.device).manual_seed(seed) if seed is not None else None
+        return self.policy.predict_action_chunk(obs, generator).cpu().numpy()
+
+    def _run(self, obs: dict[str, np.ndarray], seed: int | None) -> tuple[np.ndarray, float, float]:
+        """(chunk, ms waiting for the inference thread, ms of inference)."""
+        t0 = time.perf_counter()
+        if not self._looping:  # no inference thread: run here, one at a time
+            with self._lock:
+                t1 = time.perf_counter()
+                chunk = self._infer(obs, seed)
+            return chunk, (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        self._jobs.put((future, obs, seed, t0))
+        return future.result()
+
+    def _inference_loop(self) -> None:
+        """Serve queued inferences on the calling thread until shutdown."""
+        self._looping = True
+        try:
+            while not self._stop.is_set():
+                try:
+                    future, obs, seed, t_queued = self._jobs.get(timeout=0.05)
+                except queue.Empty:
+                    continue
+                t1 = time.perf_counter()
+                try:
+                    chunk = self._infer(obs, seed)
+                    future.set_result((chunk, (t1 - t_queued) * 1e3, (time.perf_counter() - t1) * 1e3))
+                except Exception as e:
+                    future.set_exception(e)
+        finally:
+            self._looping = False
+            while not self._jobs.empty():  # answer whatever is left rather than leave clients waiting
+                future = self._jobs.get_nowait()[0]
+                future.set_exception(RuntimeError("the server is shutting down"))
 
     def _validate(self, request: dict) -> tuple[dict[str, np.ndarray], bool, int | None, bool]:
         c = self.policy.config
@@ -260,13 +303,7 @@ class PolicyServer:
         mid = lambda name: ((getattr(norm, f"{name}_min") + getattr(norm, f"{name}_max")) / 2).cpu().numpy()  # noqa: E731
         state = np.broadcast_to(mid("state"), (1, c.n_obs_steps, c.state_dim)).astype(np.float32)
         cloud = np.broadcast_to(mid("point_cloud"), (1, c.n_obs_steps, c.n_points, c.point_channels)).astype(np.float32)
-        times = []
-        for _ in range(n):
-            t0 = time.perf_counter()
-            with self._lock:
-                self.policy.predict_action_chunk({STATE: state, POINT_CLOUD: cloud})
-            times.append((time.perf_counter() - t0) * 1e3)
-        return times
+        return [self._run({STATE: state, POINT_CLOUD: cloud}, None)[2] for _ in range(n)]
 
     # socket
     def _connection(self, ws) -> None:
@@ -279,16 +316,24 @@ class PolicyServer:
         except ConnectionClosed as e:
             log.info("connection closed: %s", e)
 
-    def start(self) -> "PolicyServer":
-        """Listen in a background thread (returns at once); ``port`` is the bound port."""
+    def start(self, inference_thread: bool = True) -> "PolicyServer":
+        """Listen in background threads and return at once (``port`` is the bound port). Inference runs
+        on a thread of its own, or, with ``inference_thread=False``, on whichever connection thread holds
+        the lock."""
         from websockets.sync.server import serve
 
+        self._stop.clear()
         # Frames past the protocol's limit are still read up to a hard cap, so that they can be answered
         # with an error; beyond the cap the connection is closed (code 1009).
         self._server = serve(self._connection, self.config.host, self.config.port,
                              max_size=4 * self.config.max_message_bytes + 2**20, compression=None)
         self._thread = threading.Thread(target=self._server.serve_forever, name="policy-server", daemon=True)
         self._thread.start()
+        if inference_thread:
+            self._inference_thread = threading.Thread(target=self._inference_loop, name="policy-inference", daemon=True)
+            self._inference_thread.start()
+            while not self._looping and self._inference_thread.is_alive():
+                time.sleep(0.001)
         return self
 
     @property
@@ -297,22 +342,30 @@ class PolicyServer:
             raise RuntimeError("the server is not listening; call start()")
         return self._server.socket.getsockname()[1]
 
-    def serve_forever(self) -> None:
-        self.start()
+    def serve_forever(self, on_ready=None) -> None:
+        """Listen, and run every inference on the calling thread, until interrupted (Ctrl-C).
+        ``on_ready(port)`` is called once the socket listens."""
+        self._looping = True  # requests arriving before the loop below starts wait for it
+        self.start(inference_thread=False)
         log.info("serving %s on ws://%s:%d", self.policy.name, self.config.host, self.port)
         try:
-            while self._thread.is_alive():
-                self._thread.join(0.5)
+            if on_ready is not None:
+                on_ready(self.port)
+            self._inference_loop()
         except KeyboardInterrupt:
             log.info("stopping")
         finally:
             self.shutdown()
 
     def shutdown(self) -> None:
+        self._stop.set()
         if self._server is not None:
             self._server.shutdown()
             self._thread.join(5)
             self._server = None
+        if self._inference_thread is not None:
+            self._inference_thread.join(5)
+            self._inference_thread = None
 
     def __enter__(self) -> "PolicyServer":
         return self.start() if self._server is None else self
