@@ -37,6 +37,9 @@ def test_a_suite_runs_skips_finished_cells_and_reports(tmp_path, capsys):
     assert rec["method"] == "BridgePolicy" and rec["config"]["head"] == "bridge" and rec["config"]["steps"] == 4
     assert 0 <= rec["final_success_rate"] <= 1 and rec["versions"]["torch"] == "2.13.0+cpu"
     assert rec["dataset"]["episodes"] == 2 and rec["cell_seconds"] > 0
+    # each suite trains in its own folder: a cell of the same task, method and seed in another suite
+    # (a longer budget, say) must not resume from this one's checkpoints
+    assert rec["config"]["out"] == str(root / "runs" / "smoke" / "reach__BridgePolicy__seed0")
     capsys.readouterr()
     assert run_suite(get_suite("smoke"), root / "results" / "smoke", root / "data", root / "runs") == []  # all done
     out = tmp_path / "docs" / "results.md"
@@ -65,3 +68,24 @@ def test_results_from_two_machines_merge_into_one_report(tmp_path):
     assert main(["bench-report", "--suite", "smoke", "--results", *dirs, "--out", str(out)]) == 0
     text = out.read_text()
     assert "Cells done: 2 of 2" in text and "| DP3 (final) |" in text and "| BridgePolicy (final) |" in text
+
+
+def test_a_curve_suite_reports_success_at_every_evaluation_step(tmp_path):
+    from bridgepolicy.bench import Suite
+    from bridgepolicy.bench_report import write_report
+
+    suite = Suite(name="c", tasks=("reach",), methods=("BridgePolicy", "DP3"), seeds=(0, 1), kind="curve")
+    evals = {("BridgePolicy", 0): [0.2, 0.6], ("BridgePolicy", 1): [0.4, 0.8], ("DP3", 0): [0.1, 0.3]}
+    finals = {("BridgePolicy", 0): 0.9, ("BridgePolicy", 1): 0.7, ("DP3", 0): 0.5}
+    (tmp_path / "res").mkdir()
+    for (method, seed), rates in evals.items():
+        rec = {"suite": "c", "cell": f"reach__{method}__seed{seed}", "sweep": {}, "task": "reach", "method": method,
+               "seed": seed, "config": {"steps": 1500}, "final_success_rate": finals[method, seed],
+               "evaluations": [{"step": 500 * (i + 1), "success_rate": r} for i, r in enumerate(rates)]}
+        (tmp_path / "res" / f"{rec['cell']}.json").write_text(json.dumps(rec))
+    out = write_report(suite, tmp_path / "res", tmp_path / "docs" / "curve.md")
+    text = out.read_text()
+    assert "| method | step 500 | step 1000 | step 1500 |" in text
+    assert "| BridgePolicy | 0.30 | 0.70 | 0.80 |" in text  # means over the two seeds
+    assert "| DP3 | 0.10 | 0.30 | 0.50 |" in text
+    assert "Cells done: 3 of 4" in text and (tmp_path / "docs" / "img" / "curve_c.png").is_file()

@@ -179,3 +179,22 @@ def test_the_cloud_command_writes_the_sampled_cloud_and_a_picture(tmp_path, caps
     assert cloud.shape == (512, 3)
     assert (tmp_path / "cloud.png").stat().st_size > 10_000
     assert f"{H * W - 10} valid readings -> 512 points" in capsys.readouterr().out
+
+
+def test_frames_are_read_from_npz_and_16_bit_png(tmp_path):
+    from PIL import Image
+
+    from bridgepolicy.camera import read_frame, read_rgb
+
+    depth, _ = scene_depth()
+    Image.fromarray(depth).save(tmp_path / "d.png")
+    rgb = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
+    np.savez(tmp_path / "f.npz", depth=depth, rgb=rgb)
+    assert np.array_equal(read_frame(tmp_path / "d.png")["depth"], depth)
+    frame = read_frame(tmp_path / "f.npz")
+    assert np.array_equal(frame["depth"], depth) and np.array_equal(frame["rgb"], rgb)
+    Image.fromarray(rgb).save(tmp_path / "c.png")
+    assert np.array_equal(read_rgb(tmp_path / "c.png"), rgb)
+    np.savez(tmp_path / "bad.npz", image=rgb)
+    with pytest.raises(ValueError, match="needs a 'depth' or a 'points' array"):
+        read_frame(tmp_path / "bad.npz")

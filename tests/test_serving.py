@@ -204,3 +204,13 @@ def test_the_serve_command_answers_on_its_port_and_stops_on_ctrl_c(checkpoint):
     finally:
         proc.send_signal(signal.SIGINT)
         assert proc.wait(30) == 0
+
+
+def test_a_frame_past_the_hard_cap_closes_only_its_own_connection(server):
+    from websockets.exceptions import ConnectionClosed
+
+    with PolicyClient(_url(server)) as bystander, PolicyClient(_url(server)) as client:
+        with pytest.raises(ConnectionClosed) as info:
+            client.send_raw(b"\x00" * (4 * server.config.max_message_bytes + 2**20 + 1))
+        assert info.value.rcvd.code == 1009  # message too big
+        assert bystander.infer(_obs(seed=6), seed=0)["action"].shape == (8, 4)

@@ -155,7 +155,8 @@ def _bench(args: argparse.Namespace) -> int:
         key, _, values = spec.partition("=")
         sweep[key] = [json.loads(v) if v[:1].isdigit() or v[:1] in "-[{" else v for v in values.split(",")]
     root = Path(args.root)
-    run_suite(suite, root / "results" / suite.name, root / "data", root / "runs", args.shard, sweep, args.limit)
+    run_suite(suite, root / "results" / suite.name, root / "data", root / "runs" / suite.name, args.shard, sweep,
+              args.limit)
     return 0
 
 
@@ -325,7 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--shard", help="I/N: take the cells whose index modulo N is I")
     b.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2", help="cross the cells with config values")
     b.add_argument("--limit", type=int, help="run at most this many cells now")
-    b.add_argument("--root", default="benchmarks", help="results/, data/ and runs/ live here")
+    b.add_argument("--root", default="benchmarks", help="results/SUITE, data/ and runs/SUITE live here")
     b.set_defaults(func=_bench)
     br = sub.add_parser("bench-report", help="write docs/results.md from a suite's result files")
     br.add_argument("--suite", default="cpu8")
