@@ -46,6 +46,7 @@ class Suite:
     train: dict = field(default_factory=dict)  # TrainConfig overrides shared by every cell
     description: str = ""
     kind: str = "table"  # "table": the paper's per-task tables; "curve": success against training steps
+    budget_note: str = ""  # where the report points for the reason behind the budget
 
 
 SUITES: dict[str, Suite] = {
@@ -58,6 +59,8 @@ SUITES: dict[str, Suite] = {
         train=dict(steps=1000, batch_size=64, eval=dict(every_steps=500, episodes=20, n_envs=10)),
         description="Two tasks from each difficulty group at CPU scale: 1000 steps, batch 64, 256 points, "
                     "evaluated at step 500 and at the end (20 episodes each).",
+        budget_note="the budget against longer training: [learning-curve.md](learning-curve.md) "
+                    "(`bridgepolicy bench --suite curve`)",
     ),
     "curve": Suite(
         name="curve",

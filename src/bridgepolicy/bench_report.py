@@ -78,6 +78,7 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
         "- evaluation: 20 episodes from seeds 100000-100019; **final** is the last checkpoint's success, "
         "**best** the mean of the best (up to 5) evaluations during training (the paper's best-5; optimistic);",
         "- entries are mean ± std over seeds; the paper's numbers (3000 epochs, GPU scale) stand beside ours.",
+        *([f"- {suite.budget_note}."] if suite.budget_note else []),
         "",
     ]
     groups: dict[str, list[str]] = defaultdict(list)
