@@ -88,4 +88,4 @@ def test_a_curve_suite_reports_success_at_every_evaluation_step(tmp_path):
     assert "| method | step 500 | step 1000 | step 1500 |" in text
     assert "| BridgePolicy | 0.30 | 0.70 | 0.80 |" in text  # means over the two seeds
     assert "| DP3 | 0.10 | 0.30 | 0.50 |" in text
-    assert "Cells done: 3 of 4" in text and (tmp_path / "docs" / "img" / "curve_c.png").is_file()
+    assert "Cells done: 3 of 4" in text and (tmp_path / "docs" / "img" / "c_steps.png").is_file()

@@ -192,8 +192,17 @@ def _write_curve(suite: Suite, records: list[dict[str, Any]], out_md: Path) -> P
             row = [f"{np.mean(curves[method][s]):.2f}" if curves[method][s] else "-" for s in steps]
             lines.append(f"| {method} | " + " | ".join(row) + " |")
     lines.append("")
+    finals = [r["final_success_rate"] for r in records if r.get("final_success_rate") is not None]
+    if finals:
+        from bridgepolicy.evaluate import wilson_interval
+
+        rate = float(np.median(finals))
+        lo, hi = wilson_interval(int(round(rate * 20)), 20)
+        lines += [f"At 20 episodes per evaluation a success rate of {rate:.2f} has a 95% Wilson interval of "
+                  f"{lo:.2f}-{hi:.2f}: two evaluations that differ by less than about {(hi - lo) / 2:.1f} do not tell "
+                  "the budgets apart.", ""]
     if records:
-        png = out_md.parent / "img" / f"curve_{suite.name}.png"
+        png = out_md.parent / "img" / f"{suite.name}_steps.png"
         _plot_curve(suite, curves, png)
         lines += [f"![success against training steps](img/{png.name})", ""]
     out_md.parent.mkdir(parents=True, exist_ok=True)
