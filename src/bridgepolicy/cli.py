@@ -233,6 +233,12 @@ def _cloud(args: argparse.Namespace) -> int:
 def _convert(args: argparse.Namespace) -> int:
     from bridgepolicy.data.convert import CloudOptions, convert
 
+    for flag, used, formats in (("--keep-images", args.keep_images, ("dp3",)),
+                                ("--filter-key", args.filter_key, ("robomimic",)),
+                                ("--state-keys", args.state_keys, ("robomimic", "lerobot")),
+                                ("--point-cloud-key", args.point_cloud_key, ("robomimic", "lerobot"))):
+        if used and args.format not in formats:
+            raise ValueError(f"{flag} applies to {' and '.join(formats)} sources, not {args.format}")
     cloud = CloudOptions(n_points=args.n_points, xyz_only=args.xyz_only,
                          crop_low=tuple(args.crop_low) if args.crop_low else None,
                          crop_high=tuple(args.crop_high) if args.crop_high else None)
@@ -249,10 +255,6 @@ def _convert(args: argparse.Namespace) -> int:
             if len(args.state_keys) != 1:
                 raise ValueError("a LeRobot dataset's state is one column: give one --state-keys name")
             options["state_key"] = args.state_keys[0]
-    for flag, value in (("--keep-images", args.keep_images and args.format != "dp3"),
-                        ("--filter-key", args.filter_key and args.format != "robomimic")):
-        if value:
-            raise ValueError(f"{flag} applies to other source formats than {args.format}")
     report = convert(args.format, args.source, args.out, cloud, overwrite=args.overwrite, **options)
     print(report.summary())
     print(f"wrote {args.out}")
