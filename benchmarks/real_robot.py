@@ -48,10 +48,10 @@ def zed_frame(seed: int = 0) -> tuple[np.ndarray, dict]:
         d = 1.0 - h
         on = (np.abs(xr * d - cx) < s) & (np.abs(yr * d - cy) < s)
         depth[on] = np.minimum(depth[on], d)
-    depth += rng.normal(0, 0.002, depth.shape)  # sensor noise
+    depth += rng.normal(0, 0.002, depth.shape)  # sensor noise (the crop starts 5 sigma above the table)
     depth[rng.uniform(size=depth.shape) < 0.03] = np.nan
     calib = dict(intrinsics=K, cam_to_base=pcl.pose_matrix([0.5, 0, 1.0], [[1, 0, 0], [0, -1, 0], [0, 0, -1]]).tolist(),
-                 crop_low=[-0.1, -0.45, 0.005], crop_high=[1.1, 0.45, 0.4], depth_range=[0.2, 3.0])
+                 crop_low=[-0.1, -0.45, 0.01], crop_high=[1.1, 0.45, 0.4], depth_range=[0.2, 3.0])
     return depth, calib
 
 
