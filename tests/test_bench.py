@@ -89,3 +89,7 @@ def test_a_curve_suite_reports_success_at_every_evaluation_step(tmp_path):
     assert "| BridgePolicy | 0.30 | 0.70 | 0.80 |" in text  # means over the two seeds
     assert "| DP3 | 0.10 | 0.30 | 0.50 |" in text
     assert "Cells done: 3 of 4" in text and (tmp_path / "docs" / "img" / "c_steps.png").is_file()
+    # a hand-written reading section survives regeneration, once
+    out.write_text(out.read_text() + "\n## Reading the curve\n\nhand-written text\n")
+    write_report(suite, tmp_path / "res", out)
+    assert out.read_text().count("hand-written text") == 1 and "| DP3 | 0.10 | 0.30 | 0.50 |" in out.read_text()

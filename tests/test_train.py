@@ -136,12 +136,12 @@ def test_unknown_config_keys_name_the_close_matches(demos, tmp_path):
 
 def test_resuming_with_another_head_or_another_shape_of_data_is_refused(demos, tmp_path):
     train(tiny(demos, tmp_path, "bridge", steps=2, eval={"final": False}))
-    with pytest.raises(ValueError, match="another config or data shape"):
+    with pytest.raises(ValueError, match="another config .*head: 'bridge' -> 'diffusion'"):
         train(tiny(demos, tmp_path, "diffusion", steps=4, eval={"final": False}), resume=True)
     d = load_dataset(demos)
     eps = [{**d.episode(i), "state": d.episode(i)["state"][:, :5]} for i in range(2)]  # a 5-dim state
     other = write_dataset(tmp_path / "other.zarr", eps, d.attrs)
-    with pytest.raises(ValueError, match="another config or data shape"):
+    with pytest.raises(ValueError, match="another config .*dataset"):
         train(tiny(other, tmp_path, "bridge", steps=4, eval={"final": False}), resume=True)
 
 
@@ -216,3 +216,12 @@ def test_the_eval_command_evaluates_a_run_in_the_environment_of_its_data(demos, 
     result = json.loads((out / "eval.json").read_text())
     assert result["task"] == "reach" and result["episodes"] == 2 and (out / "rollout_00.gif").is_file()
     assert main(["eval", str(tmp_path / "nothing")]) == 2
+
+
+def test_resuming_a_folder_trained_with_another_config_is_refused(demos, tmp_path):
+    train(tiny(demos, tmp_path, steps=2, eval={"final": False}))
+    with pytest.raises(ValueError, match=r"another config \(steps: 2 -> 4\)"):
+        train(tiny(demos, tmp_path, steps=4, eval={"final": False}), resume=True)
+    # settings that do not change what is trained may differ
+    result = train(tiny(demos, tmp_path, steps=2, eval={"final": False}, log_every=1), resume=True)
+    assert result.steps == 2

@@ -56,10 +56,11 @@ SUITES: dict[str, Suite] = {
                "pick-place-wall"),
         methods=("BridgePolicy", "DP3", "Simple DP3", "FlowPolicy"),
         seeds=(0, 1, 2),
-        train=dict(steps=1000, batch_size=64, eval=dict(every_steps=500, episodes=20, n_envs=10)),
-        description="Two tasks from each difficulty group at CPU scale: 1000 steps, batch 64, 256 points, "
-                    "evaluated at step 500 and at the end (20 episodes each).",
-        budget_note="the budget against longer training: [learning-curve.md](learning-curve.md) "
+        # 2000 steps, not 1000: at 1000 FlowPolicy was still under-trained (docs/learning-curve.md)
+        train=dict(steps=2000, batch_size=64, eval=dict(every_steps=1000, episodes=20, n_envs=10)),
+        description="Two tasks from each difficulty group at CPU scale: 2000 steps, batch 64, 256 points, "
+                    "evaluated at step 1000 and at the end (20 episodes each).",
+        budget_note="why 2000 steps, and the first 12 cells run at 1000: [learning-curve.md](learning-curve.md) "
                     "(`bridgepolicy bench --suite curve`)",
     ),
     "curve": Suite(

@@ -51,6 +51,20 @@ def default_report_path(suite: Suite) -> Path:
     return Path("docs/learning-curve.md" if suite.kind == "curve" else "docs/results.md")
 
 
+READING = "## Reading"  # a hand-written section from this heading on survives regeneration
+
+
+def _write(out_md: Path, lines: list[str]) -> Path:
+    """Write the generated report, keeping a hand-written "## Reading ..." section of the old one."""
+    text = "\n".join(lines) + "\n"
+    if out_md.is_file() and READING in out_md.read_text():
+        old = out_md.read_text()
+        text += "\n" + old[old.index(READING):].rstrip() + "\n"
+    out_md.parent.mkdir(parents=True, exist_ok=True)
+    out_md.write_text(text)
+    return out_md
+
+
 def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) -> Path:
     if isinstance(results_dirs, (str, Path)):
         results_dirs = [Path(results_dirs)]
@@ -107,9 +121,7 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
     if records:
         _plot(suite, final, png)
         lines += [f"![success per method and task](img/{png.name})", ""]
-    out_md.parent.mkdir(parents=True, exist_ok=True)
-    out_md.write_text("\n".join(lines) + "\n")
-    return out_md
+    return _write(out_md, lines)
 
 
 def _verdicts(suite: Suite, final: dict[str, dict[str, list[float]]], ours: str = "BridgePolicy") -> list[str]:
@@ -205,9 +217,7 @@ def _write_curve(suite: Suite, records: list[dict[str, Any]], out_md: Path) -> P
         png = out_md.parent / "img" / f"{suite.name}_steps.png"
         _plot_curve(suite, curves, png)
         lines += [f"![success against training steps](img/{png.name})", ""]
-    out_md.parent.mkdir(parents=True, exist_ok=True)
-    out_md.write_text("\n".join(lines) + "\n")
-    return out_md
+    return _write(out_md, lines)
 
 
 def _plot_curve(suite: Suite, curves: dict[str, dict[int, list[float]]], png: Path) -> None:

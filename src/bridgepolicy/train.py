@@ -228,6 +228,7 @@ def train(config: TrainConfig, resume: bool = False) -> TrainResult:
 
     step, history, evaluations = 0, [], []
     if resume and (ckpt := latest_checkpoint(out)) is not None:
+        _check_same_run(out, config)
         step, history, evaluations = _restore(ckpt, policy, opt, sched, ema)
     start_step = step
 
@@ -298,6 +299,23 @@ def train(config: TrainConfig, resume: bool = False) -> TrainResult:
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
     writer.close()
     return TrainResult(out, final_policy, step, seconds, history, evaluations, final_eval)
+
+
+# Settings a resumed run may change: they do not alter what is trained.
+RESUMABLE_CHANGES = {"progress", "log_every", "checkpoint_every", "keep_checkpoints", "threads", "device", "out"}
+
+
+def _check_same_run(out: Path, config: TrainConfig) -> None:
+    """Refuse to resume a run folder whose checkpoints come from another configuration."""
+    saved = out / "train_config.json"
+    if not saved.is_file():
+        return
+    before, now = json.loads(saved.read_text()), json.loads(json.dumps(to_dict(config)))
+    changed = sorted(k for k in set(before) | set(now) if k not in RESUMABLE_CHANGES and before.get(k) != now.get(k))
+    if changed:
+        diff = ", ".join(f"{k}: {before.get(k)!r} -> {now.get(k)!r}" for k in changed)
+        raise ValueError(f"{out} was trained with another config ({diff}); resume with the same config, "
+                         "or train into another folder")
 
 
 def _window_args(config: TrainConfig) -> dict[str, int]:
