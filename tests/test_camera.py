@@ -198,3 +198,14 @@ def test_frames_are_read_from_npz_and_16_bit_png(tmp_path):
     np.savez(tmp_path / "bad.npz", image=rgb)
     with pytest.raises(ValueError, match="needs a 'depth' or a 'points' array"):
         read_frame(tmp_path / "bad.npz")
+
+
+def test_the_calibration_example_in_the_docs_loads():
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "docs" / "real-robot.md").read_text()
+    example = yaml.safe_load(re.search(r"```yaml\n(.*?)```", text, re.S).group(1))
+    c = calibration_from_dict(example)
+    assert c.n_points == 2048 and c.extra == {"serial": "ZED2i-12345"}
+    assert abs(np.linalg.det(c.T[:3, :3]) - 1) < 1e-4
