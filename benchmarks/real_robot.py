@@ -31,6 +31,9 @@ from bridgepolicy.camera import DepthCamera, calibration_from_dict
 from bridgepolicy.policies import make_policy
 from bridgepolicy.serving import PolicyClient, pack
 
+sys.path.insert(0, str(Path(__file__).parent))
+from performance import timed as seconds  # noqa: E402  (median seconds, the figures' one timer)
+
 W, H = 672, 376
 START, END = "<!-- benchmarks/real_robot.py: start -->", "<!-- benchmarks/real_robot.py: end -->"
 
@@ -56,13 +59,8 @@ def zed_frame(seed: int = 0) -> tuple[np.ndarray, dict]:
 
 
 def timed(fn, reps: int) -> float:
-    fn()
-    out = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return float(np.median(out)) * 1e3
+    """Median milliseconds of fn() over reps calls, after one warm-up call."""
+    return 1e3 * seconds(fn, reps, warmup=1)
 
 
 def camera_rows(n_points: int, reps: int) -> list[str]:
