@@ -93,3 +93,39 @@ def test_a_curve_suite_reports_success_at_every_evaluation_step(tmp_path):
     out.write_text(out.read_text() + "\n## Reading the curve\n\nhand-written text\n")
     write_report(suite, tmp_path / "res", out)
     assert out.read_text().count("hand-written text") == 1 and "| DP3 | 0.10 | 0.30 | 0.50 |" in out.read_text()
+
+
+def test_the_difference_interval_matches_newcombes_published_examples():
+    from bridgepolicy.bench_report import difference_interval
+
+    # Newcombe (1998), Statistics in Medicine 17:873, Table II, method 10
+    for (k1, n1, k2, n2), (lo, hi) in {(56, 70, 48, 80): (0.0524, 0.3339), (9, 10, 3, 10): (0.1705, 0.8090),
+                                       (6, 7, 2, 7): (0.0582, 0.8062), (5, 56, 0, 29): (-0.0381, 0.1926)}.items():
+        d, a, b = difference_interval(k1, n1, k2, n2)
+        assert d == pytest.approx(k1 / n1 - k2 / n2) and (a, b) == (pytest.approx(lo, abs=1e-4), pytest.approx(hi, abs=1e-4))
+
+
+def test_the_report_gives_group_means_per_seed_and_bridgepolicy_minus_each_baseline(tmp_path):
+    from bridgepolicy.bench import Suite
+    from bridgepolicy.bench_report import write_report
+
+    suite = Suite(name="t", tasks=("door-open", "dial-turn"), methods=("BridgePolicy", "DP3"), seeds=(0, 1))
+    finals = {("BridgePolicy", "door-open", 0): 1.0, ("BridgePolicy", "dial-turn", 0): 0.8,
+              ("BridgePolicy", "door-open", 1): 0.9, ("BridgePolicy", "dial-turn", 1): 0.7,
+              ("DP3", "door-open", 0): 0.5, ("DP3", "dial-turn", 0): 0.7, ("DP3", "door-open", 1): 0.4}
+    (tmp_path / "res").mkdir()
+    for (method, task, seed), rate in finals.items():
+        rec = {"suite": "t", "cell": f"{task}__{method}__seed{seed}", "sweep": {}, "task": task, "method": method,
+               "seed": seed, "config": {"steps": 10, "eval": {"episodes": 20}}, "final_success_rate": rate,
+               "best5_success_rate": rate, "evaluations": []}
+        (tmp_path / "res" / f"{rec['cell']}.json").write_text(json.dumps(rec))
+    text = write_report(suite, tmp_path / "res", tmp_path / "results.md").read_text()
+    # seed 0: (1.0 + 0.8) / 2 = 0.90, seed 1: (0.9 + 0.7) / 2 = 0.80 -> 0.85 ± 0.05 over 2 seeds
+    assert "| BridgePolicy (final) | 0.85±0.05 (n=2) | 0.85 |" in text
+    # DP3 has both Easy tasks for seed 0 only
+    assert "| DP3 (final) | 0.60±0.00 (n=1) | 0.60 |" in text
+    assert "| BridgePolicy (paper Table 1) | 0.91±0.03 | 0.91 |" in text
+    assert "| DP3 (paper, these tasks) | 0.76 | 0.76 |" in text  # (0.86 + 0.66) / 2
+    # door-open pooled: 38/40 against 18/40, the interval excludes 0; dial-turn: 30/40 against 14/20 does not
+    row = next(line for line in text.splitlines() if line.startswith("| DP3 | "))
+    assert row.startswith("| DP3 | **+0.50 [") and "| +0.05 [-0.17, +0.29] |" in row and row.endswith("| 1 / 1 / 0 |")

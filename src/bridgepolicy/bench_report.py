@@ -16,9 +16,18 @@ from bridgepolicy.envs.tasks import DIFFICULTY, difficulty_of
 GROUP_TITLES = {"easy": "Easy", "medium": "Medium", "hard": "Hard", "very_hard": "Very Hard"}
 
 
+def _paper() -> dict[str, Any]:
+    return json.loads(resources.files("bridgepolicy.data").joinpath("paper_results.json").read_text())
+
+
 def paper_results() -> dict[str, dict[str, list[float]]]:
-    text = resources.files("bridgepolicy.data").joinpath("paper_results.json").read_text()
-    return json.loads(text)["tasks"]
+    """task -> method -> [mean, std] from the paper's appendix tables."""
+    return _paper()["tasks"]
+
+
+def paper_table1() -> dict[str, dict[str, list[float]]]:
+    """method -> MetaWorld difficulty group -> [mean, std] from the paper's Table 1 (every task of the group)."""
+    return _paper()["table1"]["groups"]
 
 
 def _table(records: list[dict], metric: str) -> dict[str, dict[str, list[float]]]:
@@ -116,12 +125,103 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
                 group = f"{np.mean([v[0] for v in ref]):.2f}" if all(ref) else "-"
                 lines.append(f"| {method} (paper) | " + " | ".join(cells) + f" | {group} |")
         lines.append("")
+    lines += _summary(suite, records, groups)
+    lines += _against_baselines(suite, records)
     lines += _verdicts(suite, final)
     png = out_md.parent / "img" / f"results_{suite.name}.png"
     if records:
         _plot(suite, final, png)
         lines += [f"![success per method and task](img/{png.name})", ""]
     return _write(out_md, lines)
+
+
+def _group_means_per_seed(records: list[dict], metric: str, method: str, tasks: list[str]) -> list[float]:
+    """For each seed that has every task of `tasks` done: the mean of `metric` over those tasks."""
+    by_seed: dict[int, dict[str, float]] = defaultdict(dict)
+    for r in records:
+        if r["method"] == method and r["task"] in tasks and r.get(metric) is not None:
+            by_seed[r["seed"]][r["task"]] = r[metric]
+    return [float(np.mean(list(v.values()))) for v in by_seed.values() if len(v) == len(tasks)]
+
+
+def _summary(suite: Suite, records: list[dict], groups: dict[str, list[str]]) -> list[str]:
+    """The group means in the layout of the paper's Table 1: ours over this suite's tasks, the paper's
+    per-task numbers averaged over the same tasks, and Table 1 itself (every task of each group)."""
+    levels = [lv for lv in DIFFICULTY if groups.get(lv)]
+    table1 = paper_table1()
+    paper = paper_results()
+    lines = ["## Summary: group means (the layout of the paper's Table 1)", "",
+             "Ours: per seed, the mean over the group's tasks in this suite, then mean ± std over the seeds that "
+             "have every task of the group done (n). \"paper, these tasks\": the paper's per-task numbers averaged "
+             "over the same tasks. \"paper Table 1\": the paper's mean over every task of the group, for context.",
+             "", "| method | " + " | ".join(GROUP_TITLES[lv] for lv in levels) + " | mean of groups |",
+             "|---" * (len(levels) + 2) + "|"]
+    for method in suite.methods:
+        for label, metric in (("final", "final_success_rate"), ("best", "best5_success_rate")):
+            per_group = [_group_means_per_seed(records, metric, method, groups[lv]) for lv in levels]
+            cells = [f"{np.mean(v):.2f}±{np.std(v):.2f} (n={len(v)})" if v else "-" for v in per_group]
+            mean = f"{np.mean([np.mean(v) for v in per_group]):.2f}" if all(per_group) else "-"
+            lines.append(f"| {method} ({label}) | " + " | ".join(cells) + f" | {mean} |")
+        ref = [[paper.get(t, {}).get(method) for t in groups[lv]] for lv in levels]
+        if all(all(r) for r in ref):
+            means = [float(np.mean([v[0] for v in r])) for r in ref]
+            lines.append(f"| {method} (paper, these tasks) | " + " | ".join(f"{m:.2f}" for m in means)
+                         + f" | {np.mean(means):.2f} |")
+        if method in table1:
+            vals = [table1[method][lv] for lv in levels]
+            lines.append(f"| {method} (paper Table 1) | " + " | ".join(f"{v[0]:.2f}±{v[1]:.2f}" for v in vals)
+                         + f" | {np.mean([v[0] for v in vals]):.2f} |")
+    return lines + [""]
+
+
+def _pooled(records: list[dict], method: str, task: str) -> tuple[int, int]:
+    """(successes, episodes) of the final evaluations of a method on a task, summed over seeds."""
+    k = n = 0
+    for r in records:
+        if r["method"] == method and r["task"] == task and r.get("final_success_rate") is not None:
+            episodes = int(r["config"]["eval"]["episodes"])
+            k += int(round(r["final_success_rate"] * episodes))
+            n += episodes
+    return k, n
+
+
+def difference_interval(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float, float]:
+    """p1 - p2 and its 95% interval by Newcombe's hybrid score method (built on the two Wilson intervals;
+    sound near 0 and 1, unlike the normal approximation)."""
+    from bridgepolicy.evaluate import wilson_interval
+
+    p1, p2 = k1 / n1, k2 / n2
+    (l1, u1), (l2, u2) = wilson_interval(k1, n1), wilson_interval(k2, n2)
+    d = p1 - p2
+    return d, d - float(np.hypot(p1 - l1, u2 - p2)), d + float(np.hypot(u1 - p1, p2 - l2))
+
+
+def _against_baselines(suite: Suite, records: list[dict], ours: str = "BridgePolicy") -> list[str]:
+    """Per task and baseline: BridgePolicy's final success minus the baseline's, episodes pooled over seeds,
+    with a 95% interval; a difference whose interval excludes 0 is marked."""
+    others = [m for m in suite.methods if m != ours]
+    if ours not in suite.methods or not others:
+        return []
+    lines = [f"## {ours} minus each baseline (final success, episodes pooled over seeds)", "",
+             "Each entry is the difference of the pooled success rates with its 95% interval (Newcombe's score "
+             "method); **bold** where the interval excludes 0. Pooling treats the seeds' episodes as one sample, "
+             "so the interval leaves out the spread between training seeds.", "",
+             "| baseline | " + " | ".join(suite.tasks) + " | better / no difference / worse |",
+             "|---" * (len(suite.tasks) + 2) + "|"]
+    for other in others:
+        cells, tally = [], [0, 0, 0]
+        for task in suite.tasks:
+            (k1, n1), (k2, n2) = _pooled(records, ours, task), _pooled(records, other, task)
+            if not n1 or not n2:
+                cells.append("-")
+                continue
+            d, lo, hi = difference_interval(k1, n1, k2, n2)
+            text = f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]"
+            separated = lo > 0 or hi < 0
+            tally[0 if lo > 0 else 2 if hi < 0 else 1] += 1
+            cells.append(f"**{text}**" if separated else text)
+        lines.append(f"| {other} | " + " | ".join(cells) + f" | {tally[0]} / {tally[1]} / {tally[2]} |")
+    return lines + [""]
 
 
 def _verdicts(suite: Suite, final: dict[str, dict[str, list[float]]], ours: str = "BridgePolicy") -> list[str]:
