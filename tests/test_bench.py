@@ -102,7 +102,8 @@ def test_the_difference_interval_matches_newcombes_published_examples():
     for (k1, n1, k2, n2), (lo, hi) in {(56, 70, 48, 80): (0.0524, 0.3339), (9, 10, 3, 10): (0.1705, 0.8090),
                                        (6, 7, 2, 7): (0.0582, 0.8062), (5, 56, 0, 29): (-0.0381, 0.1926)}.items():
         d, a, b = difference_interval(k1, n1, k2, n2)
-        assert d == pytest.approx(k1 / n1 - k2 / n2) and (a, b) == (pytest.approx(lo, abs=1e-4), pytest.approx(hi, abs=1e-4))
+        assert d == pytest.approx(k1 / n1 - k2 / n2)
+        assert (a, b) == (pytest.approx(lo, abs=1e-4), pytest.approx(hi, abs=1e-4))
 
 
 def test_the_report_gives_group_means_per_seed_and_bridgepolicy_minus_each_baseline(tmp_path):

@@ -42,7 +42,9 @@ def _table(records: list[dict], metric: str) -> dict[str, dict[str, list[float]]
 def _fmt(values: list[float]) -> str:
     if not values:
         return "-"
-    return f"{np.mean(values):.2f}±{np.std(values):.2f} (n={len(values)})" if len(values) > 1 else f"{values[0]:.2f} (n=1)"
+    if len(values) == 1:
+        return f"{values[0]:.2f} (n=1)"
+    return f"{np.mean(values):.2f}±{np.std(values):.2f} (n={len(values)})"
 
 
 def merged_results(suite: Suite, results_dirs: list[Path]) -> list[dict[str, Any]]:
