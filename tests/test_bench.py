@@ -42,6 +42,15 @@ def test_a_suite_runs_skips_finished_cells_and_reports(tmp_path, capsys):
     assert rec["config"]["out"] == str(root / "runs" / "smoke" / "reach__BridgePolicy__seed0")
     capsys.readouterr()
     assert run_suite(get_suite("smoke"), root / "results" / "smoke", root / "data", root / "runs") == []  # all done
+    # --list says where each cell stands: a lost result file leaves the cell "started" at its last checkpoint
+    (root / "results" / "smoke" / "reach__DP3__seed0.json").rename(tmp_path / "dp3.json")
+    assert main(["bench", "--suite", "smoke", "--root", str(root), "--list"]) == 0
+    listing = capsys.readouterr().out.splitlines()
+    assert listing[0].startswith("done     reach__BridgePolicy__seed0")
+    assert f"final {rec['final_success_rate']:.2f}" in listing[0]
+    assert listing[1].split() == ["started", "reach__DP3__seed0", "newest", "checkpoint", "at", "step", "4"]
+    assert listing[2].startswith("suite smoke: 1 of 2 cells done; at the median cell time so far")
+    (tmp_path / "dp3.json").rename(root / "results" / "smoke" / "reach__DP3__seed0.json")
     out = tmp_path / "docs" / "results.md"
     assert main(["bench-report", "--suite", "smoke", "--root", str(root), "--out", str(out)]) == 0
     text = out.read_text()

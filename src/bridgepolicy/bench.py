@@ -209,6 +209,28 @@ def run_suite(
     return done
 
 
+def suite_status(
+    suite: Suite, results_dir: Path, work_dir: Path, shard_spec: str | None = None,
+    sweep: dict[str, list[Any]] | None = None,
+) -> list[dict[str, Any]]:
+    """Where each cell of the suite (this shard's share) stands: "done" with its result, "started" with the
+    step of its newest checkpoint (a rerun resumes there), or "todo"."""
+    from bridgepolicy.train import latest_checkpoint
+
+    rows = []
+    for cell in shard(cells(suite, sweep), shard_spec):
+        result = results_dir / f"{cell.id}.json"
+        row: dict[str, Any] = {"cell": cell.id, "state": "todo"}
+        if result.exists():
+            rec = json.loads(result.read_text())
+            row.update(state="done", final=rec["final_success_rate"], best5=rec["best5_success_rate"],
+                       seconds=rec["cell_seconds"])
+        elif (ckpt := latest_checkpoint(work_dir / cell.id)) is not None:
+            row.update(state="started", step=int(ckpt.name.removeprefix("step_")))
+        rows.append(row)
+    return rows
+
+
 def load_results(results_dir: Path) -> list[dict[str, Any]]:
     return [json.loads(p.read_text()) for p in sorted(Path(results_dir).glob("*.json"))]
 

@@ -147,7 +147,7 @@ def _run(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from bridgepolicy.bench import get_suite, run_suite
+    from bridgepolicy.bench import get_suite, run_suite, suite_status
 
     suite = get_suite(args.suite)
     sweep = {}
@@ -155,8 +155,30 @@ def _bench(args: argparse.Namespace) -> int:
         key, _, values = spec.partition("=")
         sweep[key] = [json.loads(v) if v[:1].isdigit() or v[:1] in "-[{" else v for v in values.split(",")]
     root = Path(args.root)
-    run_suite(suite, root / "results" / suite.name, root / "data", root / "runs" / suite.name, args.shard, sweep,
-              args.limit)
+    results, runs = root / "results" / suite.name, root / "runs" / suite.name
+    if args.list:
+        return _bench_list(suite, suite_status(suite, results, runs, args.shard, sweep))
+    run_suite(suite, results, root / "data", runs, args.shard, sweep, args.limit)
+    return 0
+
+
+def _bench_list(suite, rows: list[dict]) -> int:
+    import statistics
+
+    for r in rows:
+        detail = ""
+        if r["state"] == "done":
+            detail = f"final {r['final']:.2f}  best5 {r['best5']:.2f}  {r['seconds']:.0f} s"
+        elif r["state"] == "started":
+            detail = f"newest checkpoint at step {r['step']}"
+        print(f"{r['state']:8s} {r['cell']:45s} {detail}".rstrip())
+    done = [r["seconds"] for r in rows if r["state"] == "done"]
+    left = len(rows) - len(done)
+    eta = ""
+    if done and left:
+        per_cell = statistics.median(done)
+        eta = f"; at the median cell time so far ({per_cell / 60:.1f} min), about {left * per_cell / 3600:.1f} h to go"
+    print(f"suite {suite.name}: {len(done)} of {len(rows)} cells done{eta}")
     return 0
 
 
@@ -324,11 +346,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="training config overrides")
     r.set_defaults(func=_run)
     b = sub.add_parser("bench", help="run the missing cells of a benchmark suite (resumable, shardable)")
-    b.add_argument("--suite", default="cpu8")
+    b.add_argument("--suite", default="cpu8", help="a suite of bridgepolicy.bench.SUITES (default: cpu8)")
     b.add_argument("--shard", help="I/N: take the cells whose index modulo N is I")
     b.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2", help="cross the cells with config values")
     b.add_argument("--limit", type=int, help="run at most this many cells now")
     b.add_argument("--root", default="benchmarks", help="results/SUITE, data/ and runs/SUITE live here")
+    b.add_argument("--list", action="store_true", help="print where each cell stands (done, started, todo); run nothing")
     b.set_defaults(func=_bench)
     br = sub.add_parser("bench-report", help="write docs/results.md from a suite's result files")
     br.add_argument("--suite", default="cpu8")
