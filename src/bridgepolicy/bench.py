@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import importlib.metadata
 import json
 import os
@@ -180,6 +181,7 @@ def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_d
         "best5_success_rate": summary["best5_success_rate"],
         "train_seconds": summary["train_seconds"],
         "seconds_per_step": summary["seconds_per_step"],
+        "steps_this_run": summary["steps_this_run"],  # cell_seconds covers only these when the cell resumed
         "cell_seconds": round(time.perf_counter() - t0, 1),
         "final_eval_seconds": result.final_eval["seconds"] if result.final_eval else None,
         "versions": _versions(),
@@ -199,6 +201,7 @@ def run_suite(
 ) -> list[dict[str, Any]]:
     """Run the suite's missing cells (this shard's share); returns the records made now."""
     todo = [c for c in shard(cells(suite, sweep), shard_spec) if not (results_dir / f"{c.id}.json").exists()]
+    _git_commit()  # before the first cell: a commit made while the suite runs is not the code running
     done = []
     for k, cell in enumerate(todo[:limit] if limit else todo):
         print(f"bench {suite.name}: cell {k + 1}/{len(todo)} {cell.id}", flush=True)
@@ -245,7 +248,9 @@ def _versions() -> dict[str, str]:
     return out
 
 
+@functools.cache
 def _git_commit() -> str | None:
+    """HEAD when first asked (run_suite asks before its first cell): the commit of the code that runs."""
     try:
         root = Path(__file__).resolve().parents[2]
         return subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,

@@ -380,6 +380,7 @@ def _summary(config, steps, steps_this_run, seconds, history, evaluations, final
         "head": config.head,
         "dataset": config.dataset,
         "steps": steps,
+        "steps_this_run": steps_this_run,  # fewer than steps when the run resumed from a checkpoint
         "processes": world,
         "train_seconds": round(seconds, 1),
         "seconds_per_step": round(seconds / max(steps_this_run, 1), 4),
