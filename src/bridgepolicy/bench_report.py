@@ -65,6 +65,14 @@ def default_report_path(suite: Suite) -> Path:
 READING = "## Reading"  # a hand-written section from this heading on survives regeneration
 
 
+def _evaluation(suite: Suite) -> tuple[int, str]:
+    """Episodes per evaluation and the words for its seeds, as the suite's cells are configured."""
+    from bridgepolicy.train import preset
+
+    ev = preset(suite.preset, **suite.train).eval
+    return ev.episodes, f"{ev.episodes} episodes, seeds {ev.seed}-{ev.seed + ev.episodes - 1}"
+
+
 def _write(out_md: Path, lines: list[str]) -> Path:
     """Write the generated report, keeping a hand-written "## Reading ..." section of the old one."""
     text = "\n".join(lines) + "\n"
@@ -83,6 +91,7 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
     if suite.kind == "curve":
         return _write_curve(suite, records, out_md)
     paper = paper_results()
+    _, episodes = _evaluation(suite)
     final, best = _table(records, "final_success_rate"), _table(records, "best5_success_rate")
     n_cells = len(suite.tasks) * len(suite.methods) * len(suite.seeds)
     lines = [
@@ -100,7 +109,7 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
         f"{suite.n_points} points, shared by every method and seed;",
         f"- training: preset `{suite.preset}` with {json.dumps(suite.train)}; every method gets the same data, "
         "encoder, U-Net preset (Simple DP3 excepted), batch and steps;",
-        "- evaluation: 20 episodes from seeds 100000-100019; **final** is the last checkpoint's success, "
+        f"- evaluation: {episodes}; **final** is the last checkpoint's success, "
         "**best** the mean of the best (up to 5) evaluations during training (the paper's best-5; optimistic);",
         "- entries are mean ± std over seeds; the paper's numbers (3000 epochs, GPU scale) stand beside ours.",
         *([f"- {suite.budget_note}."] if suite.budget_note else []),
@@ -291,6 +300,7 @@ def _write_curve(suite: Suite, records: list[dict[str, Any]], out_md: Path) -> P
             curves[r["method"]][step].append(rate)
     steps = sorted({s for c in curves.values() for s in c})
     n_cells = len(suite.tasks) * len(suite.methods) * len(suite.seeds)
+    n_episodes, episodes = _evaluation(suite)
     lines = [
         f"# Learning curve: suite `{suite.name}`", "", suite.description, "",
         f"Cells done: {len(records)} of {n_cells}. Made by `bridgepolicy bench --suite {suite.name}` and "
@@ -298,7 +308,7 @@ def _write_curve(suite: Suite, records: list[dict[str, Any]], out_md: Path) -> P
         f"{suite.episodes} demonstrations, {suite.n_points} points, preset `{suite.preset}` with "
         f"{json.dumps(suite.train)}. The learning rate follows one cosine schedule over the whole run, so "
         "the success at step 1000 here is not that of a 1000-step run.", "",
-        "Success rate (20 episodes, seeds 100000-100019) of the EMA policy at each evaluation:", "",
+        f"Success rate ({episodes}) of the EMA policy at each evaluation:", "",
         "| method | " + " | ".join(f"step {s}" for s in steps) + " |", "|---" * (len(steps) + 1) + "|",
     ]
     for method in suite.methods:
@@ -311,18 +321,18 @@ def _write_curve(suite: Suite, records: list[dict[str, Any]], out_md: Path) -> P
         from bridgepolicy.evaluate import wilson_interval
 
         rate = float(np.median(finals))
-        lo, hi = wilson_interval(int(round(rate * 20)), 20)
-        lines += [f"At 20 episodes per evaluation a success rate of {rate:.2f} has a 95% Wilson interval of "
+        lo, hi = wilson_interval(int(round(rate * n_episodes)), n_episodes)
+        lines += [f"At {n_episodes} episodes per evaluation a success rate of {rate:.2f} has a 95% Wilson interval of "
                   f"{lo:.2f}-{hi:.2f}: two evaluations that differ by less than about {(hi - lo) / 2:.1f} do not tell "
                   "the budgets apart.", ""]
     if records:
         png = out_md.parent / "img" / f"{suite.name}_steps.png"
-        _plot_curve(suite, curves, png)
+        _plot_curve(suite, curves, png, n_episodes)
         lines += [f"![success against training steps](img/{png.name})", ""]
     return _write(out_md, lines)
 
 
-def _plot_curve(suite: Suite, curves: dict[str, dict[int, list[float]]], png: Path) -> None:
+def _plot_curve(suite: Suite, curves: dict[str, dict[int, list[float]]], png: Path, n_episodes: int) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -335,7 +345,7 @@ def _plot_curve(suite: Suite, curves: dict[str, dict[int, list[float]]], png: Pa
         steps = sorted(curves[method])
         ax.plot(steps, [np.mean(curves[method][s]) for s in steps], marker="o", label=method)
     ax.set_xlabel("gradient steps")
-    ax.set_ylabel("success rate (20 episodes)")
+    ax.set_ylabel(f"success rate ({n_episodes} episodes)")
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
