@@ -260,24 +260,33 @@ def _verdicts(suite: Suite, final: dict[str, dict[str, list[float]]], ours: str 
 
 
 def _plot(suite: Suite, final: dict[str, dict[str, list[float]]], png: Path) -> None:
+    """Bars of our final success (mean ± std over seeds), a dot on every cell done (so that 0.00 is not
+    mistaken for "not run"), and the paper's number for the same task and method as a diamond."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tasks, methods = list(suite.tasks), list(suite.methods)
+    tasks, methods, paper = list(suite.tasks), list(suite.methods), paper_results()
     width = 0.8 / len(methods)
-    fig, ax = plt.subplots(figsize=(max(8, 1.3 * len(tasks)), 4))
+    fig, ax = plt.subplots(figsize=(max(8, 1.3 * len(tasks)), 4.4))
+    x = np.arange(len(tasks))
     for i, m in enumerate(methods):
-        mean = [np.mean(final[m][t]) if final[m][t] else np.nan for t in tasks]
+        mean = np.array([np.mean(final[m][t]) if final[m][t] else np.nan for t in tasks])
         std = [np.std(final[m][t]) if final[m][t] else 0 for t in tasks]
-        ax.bar(np.arange(len(tasks)) + i * width, mean, width, yerr=std, capsize=2, label=m)
-    ax.set_xticks(np.arange(len(tasks)) + 0.4 - width / 2)
+        bars = ax.bar(x + i * width, mean, width, yerr=std, capsize=2, label=m)
+        ax.plot(x + i * width, mean, "o", ms=3, color=bars.patches[0].get_facecolor(), mec="black", mew=0.5)
+        ref = [paper.get(t, {}).get(m, [np.nan])[0] for t in tasks]
+        ax.plot(x + i * width, ref, "D", ms=4, mfc="none", mec="black", mew=0.8,
+                label="paper (3000 epochs)" if i == 0 else None)
+    ax.set_xticks(x + 0.4 - width / 2)
     ax.set_xticklabels(tasks, rotation=30, ha="right")
     ax.set_ylabel("final success rate")
     ax.set_ylim(0, 1.05)
-    ax.legend(fontsize=8, ncol=len(methods))
-    ax.set_title(f"suite {suite.name}: mean ± std over seeds")
+    ax.legend(fontsize=8, ncol=len(methods) + 1, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
+    n = max((len(v) for per in final.values() for v in per.values()), default=0)
+    ax.set_title(f"suite {suite.name}: final success, mean ± std over seeds (up to {n}); dots: cells done",
+                 fontsize=10, pad=24)
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=100)
