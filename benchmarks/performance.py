@@ -34,6 +34,20 @@ def timed(fn, reps: int, warmup: int = 2) -> float:
     return float(np.median(out))
 
 
+def timed_pair(fa, fb, reps: int, warmup: int = 2) -> tuple[float, float, float]:
+    """Median seconds of fa() and of fb(), called alternately so that drift in the machine's speed hits
+    both alike, and the median of the per-repetition ratio fa / fb."""
+    for _ in range(warmup):
+        fa(), fb()
+    ta, tb = [], []
+    for _ in range(reps):
+        for f, t in ((fa, ta), (fb, tb)):
+            t0 = time.perf_counter()
+            f()
+            t.append(time.perf_counter() - t0)
+    return float(np.median(ta)), float(np.median(tb)), float(np.median(np.array(ta) / np.array(tb)))
+
+
 def fake_obs(B: int, n_points: int, seed: int = 0) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     return {
@@ -102,16 +116,7 @@ def inference_rows(presets: list[str], n_points: int) -> list[str]:
 
 
 def training_rows(presets: list[str], n_points: int, batch: int) -> list[str]:
-    from bridgepolicy.data.dataset import Demonstrations, WindowDataset
-
-    rng = np.random.default_rng(0)
-    T = 1000
-    demos = Demonstrations(
-        {"point_cloud": rng.normal(size=(T, n_points, 3)).astype(np.float32),
-         "state": rng.normal(size=(T, 9)).astype(np.float32), "action": rng.normal(size=(T, 4)).astype(np.float32)},
-        np.array([250, 500, 750, 1000]), {},
-    )
-    ds = WindowDataset(demos)
+    ds = synthetic_windows(n_points)
     rows = []
     for preset in presets:
         reps = 3 if preset == "paper" else 10
@@ -157,8 +162,22 @@ def training_rows(presets: list[str], n_points: int, batch: int) -> list[str]:
     return rows
 
 
-def bf16_encoder(n_points: int, batch: int) -> str:
-    """The point encoder's forward + backward in float32 and under bfloat16 autocast, same inputs."""
+def synthetic_windows(n_points: int):
+    from bridgepolicy.data.dataset import Demonstrations, WindowDataset
+
+    rng = np.random.default_rng(0)
+    T = 1000
+    demos = Demonstrations(
+        {"point_cloud": rng.normal(size=(T, n_points, 3)).astype(np.float32),
+         "state": rng.normal(size=(T, 9)).astype(np.float32), "action": rng.normal(size=(T, 4)).astype(np.float32)},
+        np.array([250, 500, 750, 1000]), {},
+    )
+    return WindowDataset(demos)
+
+
+def bf16_section(presets: list[str], n_points: int, batch: int) -> str:
+    """The point encoder alone, then a whole training step (forward + backward + AdamW, as train.py runs it
+    with precision="bf16": forward and loss under autocast, float32 weights), in float32 and bfloat16."""
     from bridgepolicy.networks.encoders import ObservationEncoder
 
     torch.manual_seed(0)
@@ -171,9 +190,32 @@ def bf16_encoder(n_points: int, batch: int) -> str:
             out = enc(pc, st)
         out.float().sum().backward()
 
-    f32, bf16 = timed(lambda: fb(False), 10), timed(lambda: fb(True), 10)
-    return (f"point encoder forward + backward, batch {batch} x 2 clouds x {n_points} points: float32 "
-            f"{f32 * 1e3:.0f} ms, bfloat16 autocast {bf16 * 1e3:.0f} ms ({f32 / bf16:.2f}x)")
+    f32, bf16, ratio = timed_pair(lambda: fb(False), lambda: fb(True), 10)
+    lines = [f"Point encoder forward + backward, batch {batch} x 2 clouds x {n_points} points: float32 "
+             f"{f32 * 1e3:.0f} ms, bfloat16 autocast {bf16 * 1e3:.0f} ms ({ratio:.2f}x).", "",
+             "Each pair is timed alternately in one loop; the speed-up is the median of the per-repetition "
+             f"ratios. This section alone: `.venv/bin/python benchmarks/performance.py --bf16-only --presets "
+             f"{' '.join(presets)} --points {n_points}`.", "",
+             f"A whole training step at batch {batch} (`--set precision=bf16`):", "",
+             "| U-Net | head | float32 step ms | bf16 step ms | speed-up |", "|---|---|---|---|---|"]
+    b = synthetic_windows(n_points).batch(np.arange(batch))
+    for preset in presets:
+        reps = 3 if preset == "paper" else 10
+        for head in ("bridge", "diffusion", "flow"):
+            p = policy_for(head, preset, n_points).train()
+            opt = torch.optim.AdamW(p.parameters(), lr=1e-4)
+
+            def step(bf16: bool):
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    loss, _ = p(b)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+
+            f32, bf16, ratio = timed_pair(lambda: step(False), lambda: step(True), reps)
+            lines.append(f"| {preset} | {head} | {f32 * 1e3:.0f} | {bf16 * 1e3:.0f} | {ratio:.2f}x |")
+            print(lines[-1], flush=True)
+    return "\n".join(lines)
 
 
 def env_rows(episodes: int) -> list[str]:
@@ -207,11 +249,16 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--out", default="docs/performance.md")
     ap.add_argument("--inference-only", action="store_true", help="print only the inference table's rows")
-    ap.add_argument("--bf16-only", action="store_true", help="print only the bfloat16 encoder comparison")
+    ap.add_argument("--bf16-only", action="store_true",
+                    help="measure only the bfloat16 comparison and rewrite that section of --out in place")
     args = ap.parse_args()
     torch.set_num_threads(2)
     if args.bf16_only:
-        print(bf16_encoder(args.points, args.batch))
+        out = Path(args.out)
+        text, head, tail = out.read_text(), "## Lower precision\n", "\n## Reading the figures"
+        start, end = text.index(head) + len(head), text.index(tail)
+        out.write_text(text[:start] + "\n" + bf16_section(args.presets, args.points, args.batch) + "\n" + text[end:])
+        print(f"rewrote the lower-precision section of {args.out}")
         return
     if args.inference_only:
         inference_rows(args.presets, args.points)
@@ -220,7 +267,7 @@ def main() -> None:
     inf = inference_rows(args.presets, args.points)
     tr = training_rows(args.presets, args.points, args.batch)
     env = env_rows(args.episodes)
-    bf16 = bf16_encoder(args.points, args.batch)
+    bf16 = bf16_section(args.presets, args.points, args.batch)
     text = f"""# Performance
 
 Machine: {cpu}, {torch.get_num_threads()} threads, torch {torch.__version__}, float32, no GPU.

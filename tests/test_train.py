@@ -225,3 +225,27 @@ def test_resuming_a_folder_trained_with_another_config_is_refused(demos, tmp_pat
     # settings that do not change what is trained may differ
     result = train(tiny(demos, tmp_path, steps=2, eval={"final": False}, log_every=1), resume=True)
     assert result.steps == 2
+
+
+@pytest.mark.parametrize("head", ["bridge", "diffusion", "flow"])
+def test_bf16_autocast_trains_close_to_fp32_and_keeps_float32_weights(demos, tmp_path, head):
+    cfg = dict(steps=3, eval={"final": False}, log_every=1)
+    fp32 = train(tiny(demos, tmp_path / "fp32", head, **cfg))
+    bf16 = train(tiny(demos, tmp_path / "bf16", head, precision="bf16", **cfg))
+    first32, first16 = fp32.history[0]["loss"], bf16.history[0]["loss"]
+    # same weights, batch and noise at step 1: only the arithmetic differs (bf16 keeps 8 bits of mantissa)
+    assert first16 != first32 and first16 == pytest.approx(first32, rel=0.05)
+    assert all(np.isfinite(h["loss"]) for h in bf16.history)
+    assert {t.dtype for t in bf16.policy.state_dict().values() if t.is_floating_point()} == {torch.float32}
+    with pytest.raises(ValueError, match="precision must be 'fp32' or 'bf16', got 'fp16'"):
+        train(tiny(demos, tmp_path / "fp16", head, precision="fp16", **cfg))
+
+
+def test_a_run_folder_from_before_a_config_field_existed_resumes(demos, tmp_path):
+    train(tiny(demos, tmp_path, steps=2, eval={"final": False}))
+    saved = json.loads((tmp_path / "train_config.json").read_text())
+    del saved["precision"]  # as an older version wrote it: the field then had its default
+    (tmp_path / "train_config.json").write_text(json.dumps(saved))
+    assert train(tiny(demos, tmp_path, steps=2, eval={"final": False}), resume=True).steps == 2
+    with pytest.raises(ValueError, match=r"precision: 'fp32' -> 'bf16'"):
+        train(tiny(demos, tmp_path, steps=2, precision="bf16", eval={"final": False}), resume=True)

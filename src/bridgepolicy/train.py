@@ -70,6 +70,10 @@ class TrainConfig:
     keep_checkpoints: int = 2
     threads: int = 2  # torch intra-op threads per process (0: leave torch's default)
     device: str = "cpu"
+    # "bf16": forward and loss under torch.autocast(bfloat16); weights, optimiser, EMA and evaluation stay
+    # float32. Faster where the hardware has bf16 matrix units (recent GPUs, AMX CPUs); "fp32" is the default
+    # and what the benchmarks use.
+    precision: str = "fp32"
     progress: bool = True
     eval: EvalSettings = field(default_factory=EvalSettings)
 
@@ -188,6 +192,8 @@ def build_policy(config: TrainConfig, demos) -> Policy:
 def train(config: TrainConfig, resume: bool = False) -> TrainResult:
     from tqdm import tqdm
 
+    if config.precision not in ("fp32", "bf16"):
+        raise ValueError(f"precision must be 'fp32' or 'bf16', got {config.precision!r}")
     rank, world = _dist_setup()
     if config.batch_size % world:
         raise ValueError(f"batch_size {config.batch_size} must be divisible by the number of processes {world}")
@@ -251,7 +257,8 @@ def train(config: TrainConfig, resume: bool = False) -> TrainResult:
         batch = {k: v.to(device) for k, v in dataset.batch(epoch_order[pos]).items()}
         torch.manual_seed(_noise_seed(config.seed, rank, step))  # the heads' t and noise for this step
         policy.on_train_step(step, total)
-        loss, metrics = model(batch)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+            loss, metrics = model(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -311,9 +318,12 @@ def _check_same_run(out: Path, config: TrainConfig) -> None:
     if not saved.is_file():
         return
     before, now = json.loads(saved.read_text()), json.loads(json.dumps(to_dict(config)))
-    changed = sorted(k for k in set(before) | set(now) if k not in RESUMABLE_CHANGES and before.get(k) != now.get(k))
+    # a key that an older version did not write had its default then
+    defaults = json.loads(json.dumps(to_dict(TrainConfig())))
+    before = {k: before.get(k, defaults.get(k)) for k in set(before) | set(now)}
+    changed = sorted(k for k in before if k not in RESUMABLE_CHANGES and before[k] != now.get(k))
     if changed:
-        diff = ", ".join(f"{k}: {before.get(k)!r} -> {now.get(k)!r}" for k in changed)
+        diff = ", ".join(f"{k}: {before[k]!r} -> {now.get(k)!r}" for k in changed)
         raise ValueError(f"{out} was trained with another config ({diff}); resume with the same config, "
                          "or train into another folder")
 
