@@ -133,7 +133,7 @@ def test_the_report_gives_group_means_per_seed_and_bridgepolicy_minus_each_basel
     # seed 0: (1.0 + 0.8) / 2 = 0.90, seed 1: (0.9 + 0.7) / 2 = 0.80 -> 0.85 ± 0.05 over 2 seeds
     assert "| BridgePolicy (final) | 0.85±0.05 (n=2) | 0.85 |" in text
     # DP3 has both Easy tasks for seed 0 only
-    assert "| DP3 (final) | 0.60±0.00 (n=1) | 0.60 |" in text
+    assert "| DP3 (final) | 0.60 (n=1) | 0.60 |" in text
     assert "| BridgePolicy (paper Table 1) | 0.91±0.03 | 0.91 |" in text
     assert "| DP3 (paper, these tasks) | 0.76 | 0.76 |" in text  # (0.86 + 0.66) / 2
     # door-open pooled: 38/40 against 18/40, the interval excludes 0; dial-turn: 30/40 against 14/20 does not

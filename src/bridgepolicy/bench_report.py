@@ -170,7 +170,7 @@ def _summary(suite: Suite, records: list[dict], groups: dict[str, list[str]]) ->
     for method in suite.methods:
         for label, metric in (("final", "final_success_rate"), ("best", "best5_success_rate")):
             per_group = [_group_means_per_seed(records, metric, method, groups[lv]) for lv in levels]
-            cells = [f"{np.mean(v):.2f}±{np.std(v):.2f} (n={len(v)})" if v else "-" for v in per_group]
+            cells = [_fmt(v) for v in per_group]
             mean = f"{np.mean([np.mean(v) for v in per_group]):.2f}" if all(per_group) else "-"
             lines.append(f"| {method} ({label}) | " + " | ".join(cells) + f" | {mean} |")
         ref = [[paper.get(t, {}).get(method) for t in groups[lv]] for lv in levels]
