@@ -115,6 +115,15 @@ def inference_rows(presets: list[str], n_points: int) -> list[str]:
     return rows
 
 
+def train_step(p, opt, batch, bf16: bool = False) -> None:
+    """One optimiser step as train.py takes it (forward and loss under autocast when bf16)."""
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        loss, _ = p(batch)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+
+
 def training_rows(presets: list[str], n_points: int, batch: int) -> list[str]:
     ds = synthetic_windows(n_points)
     rows = []
@@ -126,14 +135,7 @@ def training_rows(presets: list[str], n_points: int, batch: int) -> list[str]:
             idx = np.arange(batch)
             data = timed(lambda: ds.batch(idx), reps)
             b = ds.batch(idx)
-
-            def step():
-                loss, _ = p(b)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-
-            full = timed(step, reps)
+            full = timed(lambda: train_step(p, opt, b), reps)
             prepared = p._prepare_obs(b, stacked=True)
 
             def enc_fb():
@@ -205,14 +207,8 @@ def bf16_section(presets: list[str], n_points: int, batch: int) -> str:
             p = policy_for(head, preset, n_points).train()
             opt = torch.optim.AdamW(p.parameters(), lr=1e-4)
 
-            def step(bf16: bool):
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                    loss, _ = p(b)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-
-            f32, bf16, ratio = timed_pair(lambda: step(False), lambda: step(True), reps)
+            f32, bf16, ratio = timed_pair(lambda: train_step(p, opt, b), lambda: train_step(p, opt, b, bf16=True),
+                                          reps)
             lines.append(f"| {preset} | {head} | {f32 * 1e3:.0f} | {bf16 * 1e3:.0f} | {ratio:.2f}x |")
             print(lines[-1], flush=True)
     return "\n".join(lines)
@@ -305,8 +301,9 @@ target, loss, aligner, normalisation).
 """
     out = Path(args.out)
     marker = "## Reading the figures"  # the hand-written reading of the figures is kept across reruns
-    if out.exists() and marker in out.read_text():
-        text += "\n" + out.read_text()[out.read_text().index(marker):]
+    old = out.read_text() if out.exists() else ""
+    if marker in old:
+        text += "\n" + old[old.index(marker):]
     out.write_text(text)
     print(f"wrote {args.out}")
 

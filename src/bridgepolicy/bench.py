@@ -157,6 +157,11 @@ def dataset_for(suite: Suite, task: str, data_dir: Path) -> Path:
     return path
 
 
+def result_path(results_dir: Path, cell: Cell) -> Path:
+    """A cell's result file; the cell is done when it exists."""
+    return results_dir / f"{cell.id}.json"
+
+
 def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_dir: Path) -> dict[str, Any]:
     from bridgepolicy.train import preset, train
 
@@ -191,7 +196,7 @@ def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_d
     results_dir.mkdir(parents=True, exist_ok=True)
     tmp = results_dir / f".{cell.id}.json.tmp"
     tmp.write_text(json.dumps(record, indent=1))
-    os.replace(tmp, results_dir / f"{cell.id}.json")
+    os.replace(tmp, result_path(results_dir, cell))
     return record
 
 
@@ -200,7 +205,7 @@ def run_suite(
     sweep: dict[str, list[Any]] | None = None, limit: int | None = None,
 ) -> list[dict[str, Any]]:
     """Run the suite's missing cells (this shard's share); returns the records made now."""
-    todo = [c for c in shard(cells(suite, sweep), shard_spec) if not (results_dir / f"{c.id}.json").exists()]
+    todo = [c for c in shard(cells(suite, sweep), shard_spec) if not result_path(results_dir, c).exists()]
     _git_commit()  # before the first cell: a commit made while the suite runs is not the code running
     done = []
     for k, cell in enumerate(todo[:limit] if limit else todo):
@@ -222,7 +227,7 @@ def suite_status(
 
     rows = []
     for cell in shard(cells(suite, sweep), shard_spec):
-        result = results_dir / f"{cell.id}.json"
+        result = result_path(results_dir, cell)
         row: dict[str, Any] = {"cell": cell.id, "state": "todo"}
         if result.exists():
             rec = json.loads(result.read_text())

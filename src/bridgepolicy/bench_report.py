@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from collections import defaultdict
 from importlib import resources
@@ -16,6 +17,7 @@ from bridgepolicy.envs.tasks import DIFFICULTY, difficulty_of
 GROUP_TITLES = {"easy": "Easy", "medium": "Medium", "hard": "Hard", "very_hard": "Very Hard"}
 
 
+@functools.cache
 def _paper() -> dict[str, Any]:
     return json.loads(resources.files("bridgepolicy.data").joinpath("paper_results.json").read_text())
 
@@ -76,8 +78,8 @@ def _evaluation(suite: Suite) -> tuple[int, str]:
 def _write(out_md: Path, lines: list[str]) -> Path:
     """Write the generated report, keeping a hand-written "## Reading ..." section of the old one."""
     text = "\n".join(lines) + "\n"
-    if out_md.is_file() and READING in out_md.read_text():
-        old = out_md.read_text()
+    old = out_md.read_text() if out_md.is_file() else ""
+    if READING in old:
         text += "\n" + old[old.index(READING):].rstrip() + "\n"
     out_md.parent.mkdir(parents=True, exist_ok=True)
     out_md.write_text(text)

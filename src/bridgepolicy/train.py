@@ -317,9 +317,12 @@ def _check_same_run(out: Path, config: TrainConfig) -> None:
     saved = out / "train_config.json"
     if not saved.is_file():
         return
-    before, now = json.loads(saved.read_text()), json.loads(json.dumps(to_dict(config)))
+    def as_saved(c: TrainConfig) -> dict[str, Any]:  # tuples become lists, as in the file
+        return json.loads(json.dumps(to_dict(c)))
+
+    before, now = json.loads(saved.read_text()), as_saved(config)
     # a key that an older version did not write had its default then
-    defaults = json.loads(json.dumps(to_dict(TrainConfig())))
+    defaults = as_saved(TrainConfig())
     before = {k: before.get(k, defaults.get(k)) for k in set(before) | set(now)}
     changed = sorted(k for k in before if k not in RESUMABLE_CHANGES and before[k] != now.get(k))
     if changed:
