@@ -2,6 +2,10 @@
 training throughput by stage, environment steps and evaluation episodes per minute.
 
     .venv/bin/python benchmarks/performance.py [--presets cpu simple paper] [--out docs/performance.md]
+    python benchmarks/performance.py --device cuda --presets paper --out docs/performance-gpu.md
+
+On a GPU every clock read waits for the device's queue (torch.cuda.synchronize); the environment figures
+are the CPU's and are left out there.
 
 The floor of a sampler is the cost of the encoder (and, for the bridge, the aligner) plus NFE forward
 passes of the U-Net at the same batch, measured in the same run.
@@ -20,6 +24,18 @@ import torch
 from bridgepolicy.policies import make_policy
 
 HEADS = ("bridge", "diffusion", "flow", "regression")
+DEVICE = torch.device("cpu")  # set by --device
+
+
+def _device_flag() -> str:
+    return f" --device {DEVICE}" if DEVICE.type != "cpu" else ""
+
+
+def clock() -> float:
+    """perf_counter once the device has finished the work queued so far."""
+    if DEVICE.type == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter()
 
 
 def timed(fn, reps: int, warmup: int = 2) -> float:
@@ -28,9 +44,9 @@ def timed(fn, reps: int, warmup: int = 2) -> float:
         fn()
     out = []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        out.append(time.perf_counter() - t0)
+        out.append(clock() - t0)
     return float(np.median(out))
 
 
@@ -42,26 +58,27 @@ def timed_pair(fa, fb, reps: int, warmup: int = 2) -> tuple[float, float, float]
     ta, tb = [], []
     for _ in range(reps):
         for f, t in ((fa, ta), (fb, tb)):
-            t0 = time.perf_counter()
+            t0 = clock()
             f()
-            t.append(time.perf_counter() - t0)
+            t.append(clock() - t0)
     return float(np.median(ta)), float(np.median(tb)), float(np.median(np.array(ta) / np.array(tb)))
 
 
 def fake_obs(B: int, n_points: int, seed: int = 0) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
-    return {
+    obs = {
         "observation.state": torch.randn(B, 2, 9, generator=g),
         "observation.point_cloud": torch.randn(B, 2, n_points, 3, generator=g),
         "action": torch.randn(B, 8, 4, generator=g),
     }
+    return {k: v.to(DEVICE) for k, v in obs.items()}
 
 
 def policy_for(head: str, preset: str, n_points: int):
     torch.manual_seed(0)
     p = make_policy(head, unet=preset, n_points=n_points)
     p.fit_normalizer(fake_obs(64, n_points, seed=1))
-    return p.eval()
+    return p.to(DEVICE).eval()
 
 
 def nfe_of(p) -> int:
@@ -82,11 +99,11 @@ def inference_rows(presets: list[str], n_points: int) -> list[str]:
             for head in HEADS:
                 p = policy_for(head, preset, n_points)
                 obs = fake_obs(B, n_points)
-                gen = torch.Generator().manual_seed(0)
+                gen = torch.Generator(device=DEVICE).manual_seed(0)
                 prepared = p._prepare_obs(obs, stacked=True)
                 cond = p.encoder(prepared["point_cloud"], prepared["state"])
-                x = torch.randn(B, 8, 4)
-                t = torch.zeros(B, dtype=torch.long)
+                x = torch.randn(B, 8, 4, device=DEVICE)
+                t = torch.zeros(B, dtype=torch.long, device=DEVICE)
                 unet_in = torch.cat([x, x], -1) if getattr(p.config, "aT_as_input", False) else x
                 nfe = nfe_of(p)
                 parts = {
@@ -98,10 +115,10 @@ def inference_rows(presets: list[str], n_points: int) -> list[str]:
                 times = {k: [] for k, f in parts.items() if f is not None}
                 for rep in range(reps + 2):
                     for k in times:
-                        t0 = time.perf_counter()
+                        t0 = clock()
                         parts[k]()
                         if rep >= 2:  # the first two are warm-up
-                            times[k].append(time.perf_counter() - t0)
+                            times[k].append(clock() - t0)
                 T = {k: np.array(v) for k, v in times.items()}
                 floor = T["encoder"] + T.get("aligner", 0) + T["unet"]
                 over = np.median(T["total"] / floor - 1)
@@ -117,7 +134,7 @@ def inference_rows(presets: list[str], n_points: int) -> list[str]:
 
 def train_step(p, opt, batch, bf16: bool = False) -> None:
     """One optimiser step as train.py takes it (forward and loss under autocast when bf16)."""
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+    with torch.autocast(DEVICE.type, dtype=torch.bfloat16, enabled=bf16):
         loss, _ = p(batch)
     opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -144,8 +161,8 @@ def training_rows(presets: list[str], n_points: int, batch: int) -> list[str]:
 
             enc = timed(enc_fb, reps)
             cond = p.encoder(prepared["point_cloud"], prepared["state"]).detach()
-            x = torch.randn(batch, 8, 4)
-            t = torch.randint(0, 100, (batch,))
+            x = torch.randn(batch, 8, 4, device=DEVICE)
+            t = torch.randint(0, 100, (batch,), device=DEVICE)
 
             def unet_fb():
                 p.zero_grad(set_to_none=True)
@@ -183,12 +200,13 @@ def bf16_section(presets: list[str], n_points: int, batch: int) -> str:
     from bridgepolicy.networks.encoders import ObservationEncoder
 
     torch.manual_seed(0)
-    enc = ObservationEncoder(9, 3, 2)
-    pc, st = torch.rand(batch, 2, n_points, 3) * 2 - 1, torch.rand(batch, 2, 9) * 2 - 1
+    enc = ObservationEncoder(9, 3, 2).to(DEVICE)
+    pc = torch.rand(batch, 2, n_points, 3, device=DEVICE) * 2 - 1
+    st = torch.rand(batch, 2, 9, device=DEVICE) * 2 - 1
 
     def fb(bf16: bool):
         enc.zero_grad(set_to_none=True)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        with torch.autocast(DEVICE.type, dtype=torch.bfloat16, enabled=bf16):
             out = enc(pc, st)
         out.float().sum().backward()
 
@@ -196,7 +214,7 @@ def bf16_section(presets: list[str], n_points: int, batch: int) -> str:
     lines = [f"Point encoder forward + backward, batch {batch} x 2 clouds x {n_points} points: float32 "
              f"{f32 * 1e3:.0f} ms, bfloat16 autocast {bf16 * 1e3:.0f} ms ({ratio:.2f}x).", "",
              "Each pair is timed alternately in one loop; the speed-up is the median of the per-repetition "
-             f"ratios. This section alone: `.venv/bin/python benchmarks/performance.py --bf16-only --presets "
+             f"ratios. This section alone: `.venv/bin/python benchmarks/performance.py --bf16-only{_device_flag()} --presets "
              f"{' '.join(presets)} --points {n_points}`.", "",
              f"A whole training step at batch {batch} (`--set precision=bf16`):", "",
              "| U-Net | head | float32 step ms | bf16 step ms | speed-up |", "|---|---|---|---|---|"]
@@ -244,10 +262,15 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--out", default="docs/performance.md")
+    ap.add_argument("--device", default="cpu", help="cpu, or cuda (then the environment figures are left out)")
     ap.add_argument("--inference-only", action="store_true", help="print only the inference table's rows")
     ap.add_argument("--bf16-only", action="store_true",
                     help="measure only the bfloat16 comparison and rewrite that section of --out in place")
     args = ap.parse_args()
+    global DEVICE
+    DEVICE = torch.device(args.device)
+    if DEVICE.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(f"--device {args.device}: torch {torch.__version__} sees no CUDA device")
     torch.set_num_threads(2)
     if args.bf16_only:
         out = Path(args.out)
@@ -260,14 +283,15 @@ def main() -> None:
         inference_rows(args.presets, args.points)
         return
     cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
+    gpu = torch.cuda.get_device_name(DEVICE) if DEVICE.type == "cuda" else "no GPU"
     inf = inference_rows(args.presets, args.points)
     tr = training_rows(args.presets, args.points, args.batch)
-    env = env_rows(args.episodes)
+    env = env_rows(args.episodes) if DEVICE.type == "cpu" else ["| (left out: measured on the CPU) | | |"]
     bf16 = bf16_section(args.presets, args.points, args.batch)
     text = f"""# Performance
 
-Machine: {cpu}, {torch.get_num_threads()} threads, torch {torch.__version__}, float32, no GPU.
-Made by `.venv/bin/python benchmarks/performance.py --presets {' '.join(args.presets)} --points {args.points}`
+Machine: {cpu}, {torch.get_num_threads()} threads, {gpu}, torch {torch.__version__}, float32.
+Made by `.venv/bin/python benchmarks/performance.py{_device_flag()} --presets {' '.join(args.presets)} --points {args.points}`
 (medians; untrained weights, which do not change the cost).
 
 ## Inference: `predict_action_chunk`
