@@ -5,7 +5,7 @@ import json
 import pytest
 
 from bridgepolicy.bench import SUITES, cells, get_suite, run_suite, shard
-from bridgepolicy.bench_report import paper_results
+from bridgepolicy.bench_report import default_report_path, paper_results
 from bridgepolicy.cli import main
 
 
@@ -19,6 +19,13 @@ def test_cells_cover_the_suite_and_shards_split_them_disjointly():
     assert len(swept) == 192 and swept[0].id.endswith("__policy.lam=0.1")
     with pytest.raises(ValueError, match="I/N"):
         shard(all_cells, "3/3")
+
+
+def test_each_suite_has_a_report_of_its_own():
+    paths = {name: default_report_path(suite) for name, suite in SUITES.items() if name != "smoke"}
+    assert paths["cpu8"].name == "results.md" and paths["curve"].name == "learning-curve.md"
+    assert paths["curve-stick-pull"].name == "learning-curve-stick-pull.md"
+    assert len(set(paths.values())) == len(paths)
 
 
 def test_the_paper_numbers_are_there_for_every_task_of_the_cpu_suite():

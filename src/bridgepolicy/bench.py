@@ -74,6 +74,17 @@ SUITES: dict[str, Suite] = {
                     "3000 steps and evaluated every 500 (20 episodes each).",
         kind="curve",
     ),
+    "curve-stick-pull": Suite(
+        name="curve-stick-pull",
+        tasks=("stick-pull",),
+        methods=("BridgePolicy", "DP3", "Simple DP3", "FlowPolicy"),
+        seeds=(0,),
+        train=dict(steps=4000, batch_size=64, eval=dict(every_steps=500, episodes=20, n_envs=10)),
+        description="Is 2000 steps enough on a harder task? The cpu8 protocol on stick-pull (Very Hard), where "
+                    "FlowPolicy was still climbing at step 2000, trained for 4000 steps and evaluated every 500 "
+                    "(20 episodes each).",
+        kind="curve",
+    ),
     "smoke": Suite(
         name="smoke",
         tasks=("reach",),

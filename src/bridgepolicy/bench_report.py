@@ -61,7 +61,12 @@ def merged_results(suite: Suite, results_dirs: list[Path]) -> list[dict[str, Any
 
 
 def default_report_path(suite: Suite) -> Path:
-    return Path("docs/learning-curve.md" if suite.kind == "curve" else "docs/results.md")
+    """docs/results.md for a table; for a curve, docs/learning-curve.md (suite `curve`) or
+    docs/learning-curve-X.md (suite `curve-X`)."""
+    if suite.kind != "curve":
+        return Path("docs/results.md")
+    tag = suite.name.removeprefix("curve").lstrip("-")
+    return Path(f"docs/learning-curve-{tag}.md" if tag else "docs/learning-curve.md")
 
 
 READING = "## Reading"  # a hand-written section from this heading on survives regeneration

@@ -357,7 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--suite", default="cpu8")
     br.add_argument("--root", default="benchmarks")
     br.add_argument("--results", nargs="+", help="result folders to merge (default: ROOT/results/SUITE)")
-    br.add_argument("--out", help="report to write (default: docs/results.md; docs/learning-curve.md for a curve)")
+    br.add_argument("--out", help="report to write (default: docs/results.md; docs/learning-curve[-NAME].md for a curve suite)")
     br.set_defaults(func=_bench_report)
     cv = sub.add_parser("convert", help="convert recorded demonstrations (DP3 zarr, robomimic HDF5, LeRobot) to a dataset")
     cv.add_argument("format", choices=["dp3", "robomimic", "lerobot"])
