@@ -77,7 +77,7 @@ def fake_obs(B: int, n_points: int, seed: int = 0) -> dict[str, torch.Tensor]:
 def policy_for(head: str, preset: str, n_points: int):
     torch.manual_seed(0)
     p = make_policy(head, unet=preset, n_points=n_points)
-    p.fit_normalizer(fake_obs(64, n_points, seed=1))
+    p.fit_normalizer({k: v.cpu() for k, v in fake_obs(64, n_points, seed=1).items()})  # fitted where it was built
     return p.to(DEVICE).eval()
 
 
