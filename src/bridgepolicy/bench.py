@@ -50,12 +50,22 @@ class Suite:
     budget_note: str = ""  # where the report points for the reason behind the budget
 
 
+PAPER_COMPARISON = ("BridgePolicy", "DP3", "Simple DP3", "FlowPolicy")  # the heads of the paper's Table 1
+
+
+def _curve(name: str, task: str, steps: int, description: str) -> Suite:
+    """The cpu8 protocol on one task, one seed, evaluated every 500 steps: success against steps."""
+    return Suite(name=name, tasks=(task,), methods=PAPER_COMPARISON, seeds=(0,), kind="curve",
+                 train=dict(steps=steps, batch_size=64, eval=dict(every_steps=500, episodes=20, n_envs=10)),
+                 description=description)
+
+
 SUITES: dict[str, Suite] = {
     "cpu8": Suite(
         name="cpu8",
         tasks=("door-open", "dial-turn", "coffee-pull", "sweep-into", "assembly", "pick-place", "stick-pull",
                "pick-place-wall"),
-        methods=("BridgePolicy", "DP3", "Simple DP3", "FlowPolicy"),
+        methods=PAPER_COMPARISON,
         seeds=(0, 1, 2),
         # 2000 steps, not 1000: at 1000 FlowPolicy was still under-trained (docs/learning-curve.md)
         train=dict(steps=2000, batch_size=64, eval=dict(every_steps=1000, episodes=20, n_envs=10)),
@@ -64,27 +74,13 @@ SUITES: dict[str, Suite] = {
         budget_note="why 2000 steps, and the first 12 cells run at 1000: [learning-curve.md](learning-curve.md) "
                     "(`bridgepolicy bench --suite curve`)",
     ),
-    "curve": Suite(
-        name="curve",
-        tasks=("dial-turn",),
-        methods=("BridgePolicy", "DP3", "Simple DP3", "FlowPolicy"),
-        seeds=(0,),
-        train=dict(steps=3000, batch_size=64, eval=dict(every_steps=500, episodes=20, n_envs=10)),
-        description="The learning curve behind cpu8's budget: the cpu8 protocol on dial-turn, trained for "
-                    "3000 steps and evaluated every 500 (20 episodes each).",
-        kind="curve",
-    ),
-    "curve-stick-pull": Suite(
-        name="curve-stick-pull",
-        tasks=("stick-pull",),
-        methods=("BridgePolicy", "DP3", "Simple DP3", "FlowPolicy"),
-        seeds=(0,),
-        train=dict(steps=4000, batch_size=64, eval=dict(every_steps=500, episodes=20, n_envs=10)),
-        description="Is 2000 steps enough on a harder task? The cpu8 protocol on stick-pull (Very Hard), where "
-                    "FlowPolicy was still climbing at step 2000, trained for 4000 steps and evaluated every 500 "
-                    "(20 episodes each).",
-        kind="curve",
-    ),
+    "curve": _curve("curve", "dial-turn", 3000,
+                    "The learning curve behind cpu8's budget: the cpu8 protocol on dial-turn, trained for "
+                    "3000 steps and evaluated every 500 (20 episodes each)."),
+    "curve-stick-pull": _curve("curve-stick-pull", "stick-pull", 4000,
+                               "Is 2000 steps enough on a harder task? The cpu8 protocol on stick-pull (Very "
+                               "Hard), where FlowPolicy was still climbing at step 2000, trained for 4000 steps "
+                               "and evaluated every 500 (20 episodes each)."),
     "smoke": Suite(
         name="smoke",
         tasks=("reach",),
