@@ -53,10 +53,15 @@ class Suite:
 PAPER_COMPARISON = ("BridgePolicy", "DP3", "Simple DP3", "FlowPolicy")  # the heads of the paper's Table 1
 
 
+def _cpu_protocol(steps: int, eval_every: int) -> dict[str, Any]:
+    """cpu8's training overrides: batch 64, evaluations of 20 seeded episodes in 10 lockstep envs."""
+    return dict(steps=steps, batch_size=64, eval=dict(every_steps=eval_every, episodes=20, n_envs=10))
+
+
 def _curve(name: str, task: str, steps: int, description: str) -> Suite:
     """The cpu8 protocol on one task, one seed, evaluated every 500 steps: success against steps."""
     return Suite(name=name, tasks=(task,), methods=PAPER_COMPARISON, seeds=(0,), kind="curve",
-                 train=dict(steps=steps, batch_size=64, eval=dict(every_steps=500, episodes=20, n_envs=10)),
+                 train=_cpu_protocol(steps, eval_every=500),
                  description=description)
 
 
@@ -68,7 +73,7 @@ SUITES: dict[str, Suite] = {
         methods=PAPER_COMPARISON,
         seeds=(0, 1, 2),
         # 2000 steps, not 1000: at 1000 FlowPolicy was still under-trained (docs/learning-curve.md)
-        train=dict(steps=2000, batch_size=64, eval=dict(every_steps=1000, episodes=20, n_envs=10)),
+        train=_cpu_protocol(2000, eval_every=1000),
         description="Two tasks from each difficulty group at CPU scale: 2000 steps, batch 64, 256 points, "
                     "evaluated at step 1000 and at the end (20 episodes each).",
         budget_note="why 2000 steps, and the first 12 cells run at 1000: [learning-curve.md](learning-curve.md) "
