@@ -146,3 +146,25 @@ def test_the_report_gives_group_means_per_seed_and_bridgepolicy_minus_each_basel
     # door-open pooled: 38/40 against 18/40, the interval excludes 0; dial-turn: 30/40 against 14/20 does not
     row = next(line for line in text.splitlines() if line.startswith("| DP3 | "))
     assert row.startswith("| DP3 | **+0.50 [") and "| +0.05 [-0.17, +0.29] |" in row and row.endswith("| 1 / 1 / 0 |")
+    # over tasks, with the spread between seeds: DP3 has one seed of dial-turn, too few for an interval
+    assert "| DP3 | - |" in text.split("over tasks (final success, with the spread between seeds)")[1]
+
+
+def test_the_difference_over_tasks_counts_the_spread_between_seeds():
+    from scipy import stats
+
+    from bridgepolicy.bench_report import seed_spread_difference
+
+    ours, theirs = [0.9, 0.8, 0.85], [0.5, 0.7, 0.6, 0.45]
+    # one task: Welch's two-sample interval
+    ref = stats.ttest_ind(ours, theirs, equal_var=False).confidence_interval(0.95)
+    d, lo, hi = seed_spread_difference({"a": ours}, {"a": theirs})
+    assert (d, lo, hi) == (pytest.approx(0.2875), pytest.approx(ref.low), pytest.approx(ref.high))
+    assert (lo, hi) == (pytest.approx(0.1196, abs=1e-4), pytest.approx(0.4554, abs=1e-4))  # df = 4.37
+    # a second task where both always succeed halves the difference and its interval
+    assert seed_spread_difference({"a": ours, "b": [1.0] * 3}, {"a": theirs, "b": [1.0] * 3}) == pytest.approx(
+        (d / 2, lo / 2, hi / 2))
+    assert seed_spread_difference({"a": ours, "b": [1.0]}, {"a": theirs, "b": [1.0] * 3}) is None
+    assert seed_spread_difference({"a": [1.0, 1.0]}, {"a": [0.5, 0.5]}) == (0.5, 0.5, 0.5)
+    with pytest.raises(ValueError, match="same tasks"):
+        seed_spread_difference({"a": ours}, {"b": theirs})

@@ -145,6 +145,7 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
         lines.append("")
     lines += _summary(suite, records, groups)
     lines += _against_baselines(suite, records)
+    lines += _over_tasks(suite, final, groups)
     lines += _verdicts(suite, final)
     png = out_md.parent / "img" / f"results_{suite.name}.png"
     if records:
@@ -239,6 +240,64 @@ def _against_baselines(suite: Suite, records: list[dict], ours: str = "BridgePol
             tally[0 if lo > 0 else 2 if hi < 0 else 1] += 1
             cells.append(f"**{text}**" if separated else text)
         lines.append(f"| {other} | " + " | ".join(cells) + f" | {tally[0]} / {tally[1]} / {tally[2]} |")
+    return lines + [""]
+
+
+def seed_spread_difference(ours: dict[str, list[float]], theirs: dict[str, list[float]]
+                           ) -> tuple[float, float, float] | None:
+    """The mean over tasks of one method's success minus another's (each task counted by the mean over its
+    seeds), with a 95% Welch t interval whose variance comes from the spread of the per-seed rates (so it holds
+    the training seeds' spread as well as the episodes' noise) and whose degrees of freedom are Satterthwaite's.
+    None where a task has fewer than 2 seeds on either side; a zero-width interval where no rate varies."""
+    from scipy import stats
+
+    if set(ours) != set(theirs) or not ours:
+        raise ValueError(f"both methods need the same tasks, got {sorted(ours)} and {sorted(theirs)}")
+    k = len(ours)
+    parts = []  # (this mean's share of the difference's variance, its degrees of freedom)
+    for task in ours:
+        for values in (ours[task], theirs[task]):
+            if len(values) < 2:
+                return None
+            parts.append((float(np.var(values, ddof=1)) / len(values) / k**2, len(values) - 1))
+    d = float(np.mean([np.mean(ours[t]) for t in ours]) - np.mean([np.mean(theirs[t]) for t in ours]))
+    var = sum(v for v, _ in parts)
+    if var == 0:
+        return d, d, d
+    df = var**2 / sum(v**2 / nu for v, nu in parts if v > 0)
+    half = float(stats.t.ppf(0.975, df)) * var**0.5
+    return d, d - half, d + half
+
+
+def _over_tasks(suite: Suite, final: dict[str, dict[str, list[float]]], groups: dict[str, list[str]],
+                ours: str = "BridgePolicy") -> list[str]:
+    """BridgePolicy minus each baseline over each group's tasks and over all tasks, with intervals that count
+    the spread between seeds (the per-task table above pools episodes and leaves that spread out)."""
+    others = [m for m in suite.methods if m != ours]
+    if ours not in suite.methods or not others:
+        return []
+    levels = [lv for lv in DIFFICULTY if groups.get(lv)]
+    columns = [(GROUP_TITLES[lv], groups[lv]) for lv in levels]
+    if len(levels) > 1:
+        columns.append((f"all {len(suite.tasks)} tasks", list(suite.tasks)))
+    lines = [f"## {ours} minus each baseline over tasks (final success, with the spread between seeds)", "",
+             "Each entry is the mean over the tasks of the difference of the mean success over seeds, with a 95% "
+             "interval from the per-seed rates (Welch's t, Satterthwaite's degrees of freedom), so it counts the "
+             "spread between training seeds as well as the episodes' noise; **bold** where it excludes 0; - until "
+             "every task of the column has at least 2 seeds for both methods. With 3 seeds a task, these intervals "
+             "are wide: the spread between seeds is itself estimated from 3 numbers.", "",
+             "| baseline | " + " | ".join(title for title, _ in columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for other in others:
+        cells = []
+        for _, tasks in columns:
+            est = seed_spread_difference({t: final[ours][t] for t in tasks}, {t: final[other][t] for t in tasks})
+            if est is None:
+                cells.append("-")
+                continue
+            d, lo, hi = est
+            text = f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]"
+            cells.append(f"**{text}**" if lo > 0 or hi < 0 else text)
+        lines.append(f"| {other} | " + " | ".join(cells) + " |")
     return lines + [""]
 
 
