@@ -84,6 +84,17 @@ def test_results_from_two_machines_merge_into_one_report(tmp_path):
     assert main(["bench-report", "--suite", "smoke", "--results", *dirs, "--out", str(out)]) == 0
     text = out.read_text()
     assert "Cells done: 2 of 2" in text and "| DP3 (final) |" in text and "| BridgePolicy (final) |" in text
+    # each machine collected its own demonstrations, bit for bit the same, and the report says which
+    fp_a, fp_b = (json.loads(f.read_text())["dataset"]["sha256"]
+                  for f in [*(a / "results" / "smoke").glob("*.json"), *(b / "results" / "smoke").glob("*.json")])
+    assert fp_a == fp_b and len(fp_a) == 16
+    assert f"reach `{fp_a}`" in text
+    # results trained on other demonstrations do not merge silently
+    f = b / "results" / "smoke" / "reach__DP3__seed0.json"
+    rec = json.loads(f.read_text())
+    rec["dataset"]["sha256"] = "0" * 16
+    f.write_text(json.dumps(rec))
+    assert main(["bench-report", "--suite", "smoke", "--results", *dirs, "--out", str(out)]) == 2
 
 
 def test_a_curve_suite_reports_success_at_every_evaluation_step(tmp_path):

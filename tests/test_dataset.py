@@ -53,6 +53,18 @@ def test_collected_demonstrations_round_trip_through_the_zarr_store(collected):
     assert (out / "data" / "point_cloud" / ".zarray").is_file()
 
 
+def test_the_fingerprint_names_the_demonstrations_not_the_store(tmp_path):
+    a = write_dataset(tmp_path / "a.zarr", toy_episodes(), attrs={"task": "x"})
+    b = write_dataset(tmp_path / "b.zarr", toy_episodes(), attrs={"task": "y"})
+    fp = load_dataset(a).fingerprint()
+    assert len(fp) == 16 and load_dataset(b).fingerprint() == fp  # attributes do not count
+    changed = toy_episodes()
+    changed[1]["action"][0, 0] += 1e-6
+    assert load_dataset(write_dataset(tmp_path / "c.zarr", changed)).fingerprint() != fp
+    # the same steps cut into other episodes are other demonstrations
+    assert load_dataset(write_dataset(tmp_path / "d.zarr", toy_episodes((4, 4)))).fingerprint() != fp
+
+
 def test_every_kept_episode_ends_in_success_and_actions_are_in_range(collected):
     _, episodes, _ = collected
     for ep in episodes:

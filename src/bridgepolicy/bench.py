@@ -175,6 +175,7 @@ def result_path(results_dir: Path, cell: Cell) -> Path:
 
 
 def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_dir: Path) -> dict[str, Any]:
+    from bridgepolicy.data.dataset import load_dataset
     from bridgepolicy.train import preset, train
 
     t0 = time.perf_counter()
@@ -191,7 +192,8 @@ def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_d
         "seed": cell.seed,
         "sweep": dict(cell.sweep),
         "config": dataclasses.asdict(config),
-        "dataset": {"path": str(data), "episodes": suite.episodes, "n_points": suite.n_points},
+        "dataset": {"path": str(data), "episodes": suite.episodes, "n_points": suite.n_points,
+                    "sha256": load_dataset(data).fingerprint()},
         "evaluations": summary["evaluations"],
         "final_success_rate": summary["final_success_rate"],
         "final_success_ci95": summary["final_success_ci95"],

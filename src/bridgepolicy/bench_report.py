@@ -91,6 +91,23 @@ def _write(out_md: Path, lines: list[str]) -> Path:
     return out_md
 
 
+def dataset_fingerprints(records: list[dict[str, Any]]) -> dict[str, str]:
+    """Each task's demonstration fingerprint, from the records that carry one. Cells of one task
+    trained on different demonstrations (a machine that collected with other versions, say) are not
+    comparable, so that is an error naming them."""
+    seen: dict[str, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
+    for r in records:
+        fp = r.get("dataset", {}).get("sha256")
+        if fp:
+            seen[r["task"]][fp].append(r["cell"])
+    for task, by_fp in seen.items():
+        if len(by_fp) > 1:
+            parts = "; ".join(f"{fp}: {', '.join(sorted(c))}" for fp, c in sorted(by_fp.items()))
+            raise ValueError(f"the {task} cells were trained on different demonstrations ({parts}); "
+                             "re-run the cells of one side on the other's dataset")
+    return {task: next(iter(by_fp)) for task, by_fp in sorted(seen.items())}
+
+
 def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) -> Path:
     if isinstance(results_dirs, (str, Path)):
         results_dirs = [Path(results_dirs)]
@@ -100,6 +117,7 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
     paper = paper_results()
     _, episodes = _evaluation(suite)
     final, best = _table(records, "final_success_rate"), _table(records, "best5_success_rate")
+    fingerprints = dataset_fingerprints(records)
     n_cells = len(suite.tasks) * len(suite.methods) * len(suite.seeds)
     lines = [
         f"# Benchmark results: suite `{suite.name}`",
@@ -114,6 +132,8 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
         "",
         f"- demonstrations: {suite.episodes} successful expert episodes per task (seeds from 0), "
         f"{suite.n_points} points, shared by every method and seed;",
+        *([f"- demonstration fingerprints (`Demonstrations.fingerprint()`, the same in every cell that records "
+           f"one): " + ", ".join(f"{t} `{fp}`" for t, fp in fingerprints.items()) + ";"] if fingerprints else []),
         f"- training: preset `{suite.preset}` with {json.dumps(suite.train)}; every method gets the same data, "
         "encoder, U-Net preset (Simple DP3 excepted), batch and steps;",
         f"- evaluation: {episodes}; **final** is the last checkpoint's success, "

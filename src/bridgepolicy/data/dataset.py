@@ -13,6 +13,7 @@ crash never leaves a half-written dataset under the target name.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import tempfile
@@ -108,6 +109,17 @@ class Demonstrations:
     def episode(self, i: int) -> dict[str, np.ndarray]:
         s = self.episode_slice(i)
         return {k: v[s] for k, v in self.data.items()}
+
+    def fingerprint(self) -> str:
+        """The first 16 hex digits of a SHA-256 over the arrays (names, dtypes, shapes and bytes) and
+        the episode ends: equal exactly when two datasets hold the same demonstrations, whatever the
+        store's chunking or attributes."""
+        h = hashlib.sha256()
+        for name, array in sorted({**self.data, "episode_ends": self.episode_ends}.items()):
+            a = np.ascontiguousarray(array)
+            h.update(f"{name}:{a.dtype.str}:{a.shape};".encode())
+            h.update(a.tobytes())
+        return h.hexdigest()[:16]
 
 
 def load_dataset(path: str | os.PathLike, keys: Iterable[str] | None = None) -> Demonstrations:
