@@ -346,8 +346,8 @@ def _verdicts(suite: Suite, final: dict[str, dict[str, list[float]]], ours: str 
 
 
 def _plot(suite: Suite, final: dict[str, dict[str, list[float]]], png: Path) -> None:
-    """Bars of our final success (mean ± std over seeds), a dot on every cell done (so that 0.00 is not
-    mistaken for "not run"), and the paper's number for the same task and method as a diamond."""
+    """Bars of our final success (mean ± std over seeds), a circle for every seed's cell (so that 0.00 is
+    not mistaken for "not run"), and the paper's number for the same task and method as a diamond."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -360,8 +360,11 @@ def _plot(suite: Suite, final: dict[str, dict[str, list[float]]], png: Path) -> 
     for i, m in enumerate(methods):
         mean = np.array([np.mean(final[m][t]) if final[m][t] else np.nan for t in tasks])
         std = [np.std(final[m][t]) if final[m][t] else 0 for t in tasks]
-        bars = ax.bar(x + i * width, mean, width, yerr=std, capsize=2, label=m)
-        ax.plot(x + i * width, mean, "o", ms=3, color=bars.patches[0].get_facecolor(), mec="black", mew=0.5)
+        ax.bar(x + i * width, mean, width, yerr=std, capsize=2, label=m)
+        seeds = [(x[j] + i * width, v) for j, t in enumerate(tasks) for v in final[m][t]]
+        if seeds:
+            ax.plot(*zip(*seeds), "o", ms=3.5, mfc="white", mec="black", mew=0.6,
+                    label="each seed" if i == 0 else None)
         ref = [paper.get(t, {}).get(m, [np.nan])[0] for t in tasks]
         ax.plot(x + i * width, ref, "D", ms=4, mfc="none", mec="black", mew=0.8,
                 label="paper (3000 epochs)" if i == 0 else None)
@@ -369,9 +372,9 @@ def _plot(suite: Suite, final: dict[str, dict[str, list[float]]], png: Path) -> 
     ax.set_xticklabels(tasks, rotation=30, ha="right")
     ax.set_ylabel("final success rate")
     ax.set_ylim(0, 1.05)
-    ax.legend(fontsize=8, ncol=len(methods) + 1, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
+    ax.legend(fontsize=8, ncol=len(methods) + 2, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
     n = max((len(v) for per in final.values() for v in per.values()), default=0)
-    ax.set_title(f"suite {suite.name}: final success, mean ± std over seeds (up to {n}); dots: cells done",
+    ax.set_title(f"suite {suite.name}: final success, mean ± std over seeds (up to {n}) and each seed",
                  fontsize=10, pad=24)
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
