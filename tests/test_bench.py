@@ -177,5 +177,9 @@ def test_the_difference_over_tasks_counts_the_spread_between_seeds():
         (d / 2, lo / 2, hi / 2))
     assert seed_spread_difference({"a": ours, "b": [1.0]}, {"a": theirs, "b": [1.0] * 3}) is None
     assert seed_spread_difference({"a": [1.0, 1.0]}, {"a": [0.5, 0.5]}) == (0.5, 0.5, 0.5)
+    # two seeds that disagree: Welch's interval (df 1.03) reaches past what a difference of rates can be
+    wide = stats.ttest_ind([1.0, 0.2], [0.0, 0.1], equal_var=False).confidence_interval(0.95)
+    assert wide.low < -1 and wide.high > 1
+    assert seed_spread_difference({"a": [1.0, 0.2]}, {"a": [0.0, 0.1]}) == (pytest.approx(0.55), -1.0, 1.0)
     with pytest.raises(ValueError, match="same tasks"):
         seed_spread_difference({"a": ours}, {"b": theirs})

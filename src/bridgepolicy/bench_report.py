@@ -268,7 +268,9 @@ def seed_spread_difference(ours: dict[str, list[float]], theirs: dict[str, list[
     """The mean over tasks of one method's success minus another's (each task counted by the mean over its
     seeds), with a 95% Welch t interval whose variance comes from the spread of the per-seed rates (so it holds
     the training seeds' spread as well as the episodes' noise) and whose degrees of freedom are Satterthwaite's.
-    None where a task has fewer than 2 seeds on either side; a zero-width interval where no rate varies."""
+    None where a task has fewer than 2 seeds on either side; a zero-width interval where no rate varies. The
+    interval is cut to [-1, 1], where a difference of success rates lies (with 2 seeds a task, t's quantile is
+    large enough to reach past it)."""
     from scipy import stats
 
     if set(ours) != set(theirs) or not ours:
@@ -286,7 +288,7 @@ def seed_spread_difference(ours: dict[str, list[float]], theirs: dict[str, list[
         return d, d, d
     df = var**2 / sum(v**2 / nu for v, nu in parts if v > 0)
     half = float(stats.t.ppf(0.975, df)) * var**0.5
-    return d, d - half, d + half
+    return d, max(d - half, -1.0), min(d + half, 1.0)
 
 
 def _over_tasks(suite: Suite, final: dict[str, dict[str, list[float]]], groups: dict[str, list[str]],
@@ -305,7 +307,8 @@ def _over_tasks(suite: Suite, final: dict[str, dict[str, list[float]]], groups: 
              "interval from the per-seed rates (Welch's t, Satterthwaite's degrees of freedom), so it counts the "
              "spread between training seeds as well as the episodes' noise; **bold** where it excludes 0; - until "
              "every task of the column has at least 2 seeds for both methods. With 3 seeds a task, these intervals "
-             "are wide: the spread between seeds is itself estimated from 3 numbers.", "",
+             "are wide: the spread between seeds is itself estimated from 3 numbers. Intervals are cut to "
+             "[-1, +1], the range of a difference of success rates.", "",
              "| baseline | " + " | ".join(title for title, _ in columns) + " |", "|---" * (len(columns) + 1) + "|"]
     for other in others:
         cells = []
