@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from bridgepolicy.bench import SUITES, cells, get_suite, run_suite, shard
@@ -66,6 +67,11 @@ def test_a_suite_runs_skips_finished_cells_and_reports(tmp_path, capsys):
     assert "## Where BridgePolicy does not win" in text
     b, d = (json.loads(f.read_text())["final_success_rate"] for f in files)
     assert (f"- reach: DP3 {'ties' if d == b else 'beats'} BridgePolicy" in text) == (d >= b)
+    # the cost of the cells, from the files
+    recs = [json.loads(f.read_text()) for f in files]
+    minutes = np.median([r["cell_seconds"] for r in recs]) / 60
+    assert f"a median cell took {minutes:.1f} min (2 cells that ran in one go)" in text
+    assert f"BridgePolicy {recs[0]['seconds_per_step']:.2f}, DP3 {recs[1]['seconds_per_step']:.2f}" in text
     # the table's numbers are the files' numbers
     for f in files:
         r = json.loads(f.read_text())

@@ -108,6 +108,26 @@ def dataset_fingerprints(records: list[dict[str, Any]]) -> dict[str, str]:
     return {task: next(iter(by_fp)) for task, by_fp in sorted(seen.items())}
 
 
+def compute_cost(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
+    """What the cells cost: the median cell (of those that ran all their steps in one go, so that no resume
+    splits them), the median seconds per training step per method, and the total over every cell done
+    (a resumed cell counts only the run that finished it)."""
+    whole = [r for r in records if r.get("steps_this_run") == r["config"]["steps"]]
+    if not whole:
+        return []
+    per_step = {m: np.median([r["seconds_per_step"] for r in whole if r["method"] == m]) for m in suite.methods
+                if any(r["method"] == m for r in whole)}
+    evals = [r["final_eval_seconds"] for r in whole if r.get("final_eval_seconds")]
+    cpus = sorted({str(r.get("machine", {}).get("cpus")) for r in records})
+    return [
+        f"- compute ({'/'.join(cpus)} CPUs, float32): a median cell took "
+        f"{np.median([r['cell_seconds'] for r in whole]) / 60:.1f} min ({len(whole)} cells that ran in one go); "
+        "median seconds per training step " + ", ".join(f"{m} {v:.2f}" for m, v in per_step.items())
+        + (f"; the final evaluation a median {np.median(evals):.0f} s" if evals else "")
+        + f"; the {len(records)} cells done took {sum(r['cell_seconds'] for r in records) / 3600:.1f} h in all;",
+    ]
+
+
 def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) -> Path:
     if isinstance(results_dirs, (str, Path)):
         results_dirs = [Path(results_dirs)]
@@ -138,6 +158,7 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
         "encoder, U-Net preset (Simple DP3 excepted), batch and steps;",
         f"- evaluation: {episodes}; **final** is the last checkpoint's success, "
         "**best** the mean of the best (up to 5) evaluations during training (the paper's best-5; optimistic);",
+        *compute_cost(suite, records),
         "- entries are mean ± std over seeds; the paper's numbers (3000 epochs, GPU scale) stand beside ours.",
         *([f"- {suite.budget_note}."] if suite.budget_note else []),
         "",
