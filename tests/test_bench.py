@@ -38,6 +38,12 @@ def test_the_paper_numbers_are_there_for_every_task_of_the_cpu_suite():
 
 def test_a_suite_runs_skips_finished_cells_and_reports(tmp_path, capsys):
     root = tmp_path / "bench"
+    # a run given a few minutes starts the first cell (nothing says how long one takes yet), then stops
+    # before a second one that would not fit
+    assert main(["bench", "--suite", "smoke", "--root", str(root), "--minutes", "0.001"]) == 0
+    out = capsys.readouterr().out
+    assert [p.name for p in (root / "results" / "smoke").glob("*.json")] == ["reach__BridgePolicy__seed0.json"]
+    assert "bench smoke: stopping with 1 cell to do: the next would take about" in out
     assert main(["bench", "--suite", "smoke", "--root", str(root)]) == 0
     files = sorted((root / "results" / "smoke").glob("*.json"))
     assert [f.name for f in files] == ["reach__BridgePolicy__seed0.json", "reach__DP3__seed0.json"]

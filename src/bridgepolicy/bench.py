@@ -17,6 +17,7 @@ import functools
 import importlib.metadata
 import json
 import os
+import statistics
 import subprocess
 import time
 from dataclasses import dataclass, field
@@ -216,18 +217,33 @@ def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_d
 
 def run_suite(
     suite: Suite, results_dir: Path, data_dir: Path, work_dir: Path, shard_spec: str | None = None,
-    sweep: dict[str, list[Any]] | None = None, limit: int | None = None,
+    sweep: dict[str, list[Any]] | None = None, limit: int | None = None, minutes: float | None = None,
 ) -> list[dict[str, Any]]:
-    """Run the suite's missing cells (this shard's share); returns the records made now."""
+    """Run the suite's missing cells (this shard's share); returns the records made now.
+
+    ``minutes`` bounds the run for a machine lent for a while: a cell starts only if, at the median time
+    of the suite's cells done so far, it would end within that many minutes of the start (before any cell
+    is done, a cell starts while time is left). Stopping between cells loses nothing."""
     todo = [c for c in shard(cells(suite, sweep), shard_spec) if not result_path(results_dir, c).exists()]
     _git_commit()  # before the first cell: a commit made while the suite runs is not the code running
-    done = []
+    times = [r["cell_seconds"] for r in load_results(results_dir) if r.get("steps_this_run") == r["config"]["steps"]]
+    t0, done = time.perf_counter(), []
     for k, cell in enumerate(todo[:limit] if limit else todo):
+        if minutes is not None:
+            left = minutes * 60 - (time.perf_counter() - t0)
+            need = statistics.median(times) if times else 0.0
+            if need >= left:
+                n = len(todo) - k
+                print(f"bench {suite.name}: stopping with {n} cell{'s' * (n != 1)} to do: the next would take about "
+                      f"{need / 60:.1f} min and {max(left, 0) / 60:.1f} of the {minutes:g} min are left", flush=True)
+                break
         print(f"bench {suite.name}: cell {k + 1}/{len(todo)} {cell.id}", flush=True)
         rec = run_cell(suite, cell, results_dir, data_dir, work_dir)
         print(f"  final {rec['final_success_rate']:.2f}  best5 {rec['best5_success_rate']:.2f}  "
               f"{rec['cell_seconds']:.0f} s", flush=True)
         done.append(rec)
+        if rec["steps_this_run"] == rec["config"]["steps"]:
+            times.append(rec["cell_seconds"])
     return done
 
 

@@ -158,7 +158,7 @@ def _bench(args: argparse.Namespace) -> int:
     results, runs = root / "results" / suite.name, root / "runs" / suite.name
     if args.list:
         return _bench_list(suite, suite_status(suite, results, runs, args.shard, sweep))
-    run_suite(suite, results, root / "data", runs, args.shard, sweep, args.limit)
+    run_suite(suite, results, root / "data", runs, args.shard, sweep, args.limit, args.minutes)
     return 0
 
 
@@ -350,6 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--shard", help="I/N: take the cells whose index modulo N is I")
     b.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2", help="cross the cells with config values")
     b.add_argument("--limit", type=int, help="run at most this many cells now")
+    b.add_argument("--minutes", type=float, help="start no cell that would end (at the median cell time so far) "
+                   "more than this many minutes from now")
     b.add_argument("--root", default="benchmarks", help="results/SUITE, data/ and runs/SUITE live here")
     b.add_argument("--list", action="store_true", help="print where each cell stands (done, started, todo); run nothing")
     b.set_defaults(func=_bench)
