@@ -226,7 +226,7 @@ def run_suite(
     is done, a cell starts while time is left). Stopping between cells loses nothing."""
     todo = [c for c in shard(cells(suite, sweep), shard_spec) if not result_path(results_dir, c).exists()]
     _git_commit()  # before the first cell: a commit made while the suite runs is not the code running
-    times = [r["cell_seconds"] for r in load_results(results_dir) if r.get("steps_this_run") == r["config"]["steps"]]
+    times = [r["cell_seconds"] for r in load_results(results_dir) if ran_in_one_go(r)]
     t0, done = time.perf_counter(), []
     for k, cell in enumerate(todo[:limit] if limit else todo):
         if minutes is not None:
@@ -242,7 +242,7 @@ def run_suite(
         print(f"  final {rec['final_success_rate']:.2f}  best5 {rec['best5_success_rate']:.2f}  "
               f"{rec['cell_seconds']:.0f} s", flush=True)
         done.append(rec)
-        if rec["steps_this_run"] == rec["config"]["steps"]:
+        if ran_in_one_go(rec):
             times.append(rec["cell_seconds"])
     return done
 
@@ -267,6 +267,11 @@ def suite_status(
             row.update(state="started", step=int(ckpt.name.removeprefix("step_")))
         rows.append(row)
     return rows
+
+
+def ran_in_one_go(record: dict[str, Any]) -> bool:
+    """Whether a cell ran all its steps in one run, so that its ``cell_seconds`` is the whole cell's cost."""
+    return record.get("steps_this_run") == record["config"]["steps"]
 
 
 def load_results(results_dir: Path) -> list[dict[str, Any]]:

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from bridgepolicy.bench import Suite, load_results
+from bridgepolicy.bench import Suite, load_results, ran_in_one_go
 from bridgepolicy.envs.tasks import DIFFICULTY, difficulty_of
 
 GROUP_TITLES = {"easy": "Easy", "medium": "Medium", "hard": "Hard", "very_hard": "Very Hard"}
@@ -112,7 +112,7 @@ def compute_cost(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
     """What the cells cost: the median cell (of those that ran all their steps in one go, so that no resume
     splits them), the median seconds per training step per method, and the total over every cell done
     (a resumed cell counts only the run that finished it)."""
-    whole = [r for r in records if r.get("steps_this_run") == r["config"]["steps"]]
+    whole = [r for r in records if ran_in_one_go(r)]
     if not whole:
         return []
     per_step = {m: np.median([r["seconds_per_step"] for r in whole if r["method"] == m]) for m in suite.methods
