@@ -158,8 +158,14 @@ def test_the_report_gives_group_means_per_seed_and_bridgepolicy_minus_each_basel
         rec = {"suite": "t", "cell": f"{task}__{method}__seed{seed}", "sweep": {}, "task": task, "method": method,
                "seed": seed, "config": {"steps": 10, "eval": {"episodes": 20}}, "final_success_rate": rate,
                "best5_success_rate": rate, "evaluations": []}
+        if (method, task, seed) == ("BridgePolicy", "door-open", 0):
+            rec["evaluations"] = [{"step": 5, "success_rate": 0.6}]
         (tmp_path / "res" / f"{rec['cell']}.json").write_text(json.dumps(rec))
     text = write_report(suite, tmp_path / "res", tmp_path / "results.md").read_text()
+    # every cell step by step, seeds side by side; DP3's dial-turn seed 1 is not done
+    assert "(success at steps 5, 10; seed 0 / seed 1)" in text
+    assert "| door-open | 0.60 -> 1.00 / 0.90 | 0.50 / 0.40 |" in text
+    assert "| dial-turn | 0.80 / 0.70 | 0.70 / - |" in text
     # seed 0: (1.0 + 0.8) / 2 = 0.90, seed 1: (0.9 + 0.7) / 2 = 0.80 -> 0.85 ± 0.05 over 2 seeds
     assert "| BridgePolicy (final) | 0.85±0.05 (n=2) | 0.85 |" in text
     # DP3 has both Easy tasks for seed 0 only

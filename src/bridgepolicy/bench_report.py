@@ -185,6 +185,7 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
                 lines.append(f"| {method} (paper) | " + " | ".join(cells) + f" | {group} |")
         lines.append("")
     lines += _summary(suite, records, groups)
+    lines += _per_seed(suite, records)
     lines += _against_baselines(suite, records)
     lines += _over_tasks(suite, final, groups)
     lines += _verdicts(suite, final)
@@ -193,6 +194,26 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
         _plot(suite, final, png)
         lines += [f"![success per method and task](img/{png.name})", ""]
     return _write(out_md, lines)
+
+
+def _per_seed(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
+    """Every cell's success at each evaluation step, seeds side by side: how a head got to its final number."""
+    by_cell = {(r["task"], r["method"], r["seed"]): curve_points(r) for r in records}
+    steps = sorted({s for pts in by_cell.values() for s, _ in pts})
+    if not steps:
+        return []
+    seeds = " / ".join(f"seed {s}" for s in suite.seeds)
+    lines = [f"## Every cell, step by step (success at steps {', '.join(map(str, steps))}; {seeds})", "",
+             "Each entry gives a cell's evaluations in the order of training (the last is **final**), the seeds "
+             "side by side; - is a cell not done yet.", "",
+             "| task | " + " | ".join(suite.methods) + " |", "|---" * (len(suite.methods) + 1) + "|"]
+    for task in suite.tasks:
+        row = []
+        for method in suite.methods:
+            per_seed = [by_cell.get((task, method, seed)) for seed in suite.seeds]
+            row.append(" / ".join(" -> ".join(f"{v:.2f}" for _, v in pts) if pts else "-" for pts in per_seed))
+        lines.append(f"| {task} | " + " | ".join(row) + " |")
+    return lines + [""]
 
 
 def _group_means_per_seed(records: list[dict], metric: str, method: str, tasks: list[str]) -> list[float]:
