@@ -262,7 +262,7 @@ def suite_status(
         if result.exists():
             rec = json.loads(result.read_text())
             row.update(state="done", final=rec["final_success_rate"], best5=rec["best5_success_rate"],
-                       seconds=rec["cell_seconds"])
+                       seconds=rec["cell_seconds"], one_go=ran_in_one_go(rec))
         elif (ckpt := latest_checkpoint(work_dir / cell.id)) is not None:
             row.update(state="started", step=int(ckpt.name.removeprefix("step_")))
         rows.append(row)

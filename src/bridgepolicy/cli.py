@@ -172,11 +172,12 @@ def _bench_list(suite, rows: list[dict]) -> int:
         elif r["state"] == "started":
             detail = f"newest checkpoint at step {r['step']}"
         print(f"{r['state']:8s} {r['cell']:45s} {detail}".rstrip())
-    done = [r["seconds"] for r in rows if r["state"] == "done"]
+    done = [r for r in rows if r["state"] == "done"]
+    whole = [r["seconds"] for r in done if r["one_go"]]  # a resumed cell's seconds are only its last run's
     left = len(rows) - len(done)
     eta = ""
-    if done and left:
-        per_cell = statistics.median(done)
+    if whole and left:
+        per_cell = statistics.median(whole)
         eta = f"; at the median cell time so far ({per_cell / 60:.1f} min), about {left * per_cell / 3600:.1f} h to go"
     print(f"suite {suite.name}: {len(done)} of {len(rows)} cells done{eta}")
     return 0
