@@ -179,7 +179,8 @@ def test_warmup_runs_inferences_and_an_unfitted_policy_is_refused(checkpoint):
         PolicyServer(make_policy("bridge", n_points=64))
 
 
-def test_the_serve_command_answers_on_its_port_and_stops_on_ctrl_c(checkpoint):
+@pytest.mark.parametrize("stop_signal", ["SIGINT", "SIGTERM"])
+def test_the_serve_command_answers_on_its_port_and_stops_on_ctrl_c_or_sigterm(checkpoint, stop_signal):
     import signal
     import socket
     import subprocess
@@ -202,7 +203,7 @@ def test_the_serve_command_answers_on_its_port_and_stops_on_ctrl_c(checkpoint):
             reply = client.infer(_obs(seed=4), seed=3)
             assert reply["action"].shape == (8, 4) and reply["timing"]["queue_ms"] >= 0
     finally:
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(getattr(signal, stop_signal))
         assert proc.wait(30) == 0
 
 

@@ -29,6 +29,7 @@ import concurrent.futures
 import contextlib
 import logging
 import queue
+import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -145,6 +146,7 @@ class PolicyServer:
         self._inference_thread: threading.Thread | None = None
         self._looping = False
         self._stop = threading.Event()
+        self._interrupted = False  # set by serve_forever's signal handler
         self._latency_ms: collections.deque = collections.deque(maxlen=10_000)
         self.requests = 0
         self.errors = 0
@@ -218,7 +220,7 @@ class PolicyServer:
         """Serve queued inferences on the calling thread until shutdown."""
         self._looping = True
         try:
-            while not self._stop.is_set():
+            while not self._stop.is_set() and not self._interrupted:
                 try:
                     future, obs, seed, t_queued = self._jobs.get(timeout=0.05)
                 except queue.Empty:
@@ -343,18 +345,28 @@ class PolicyServer:
         return self._server.socket.getsockname()[1]
 
     def serve_forever(self, on_ready=None) -> None:
-        """Listen, and run every inference on the calling thread, until interrupted (Ctrl-C).
+        """Listen, and run every inference on the calling thread, until interrupted (Ctrl-C or SIGTERM).
         ``on_ready(port)`` is called once the socket listens."""
+        # Ctrl-C and SIGTERM end the loop between two inferences. A KeyboardInterrupt raised at an arbitrary
+        # point could leave the job queue's lock held and hang the shutdown that follows.
+        def stop(signum, frame) -> None:
+            self._interrupted = True
+
+        self._interrupted = False
+        on_main = threading.current_thread() is threading.main_thread()
+        previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)} if on_main else {}
         self._looping = True  # requests arriving before the loop below starts wait for it
-        self.start(inference_thread=False)
-        log.info("serving %s on ws://%s:%d", self.policy.name, self.config.host, self.port)
         try:
+            self.start(inference_thread=False)
+            log.info("serving %s on ws://%s:%d", self.policy.name, self.config.host, self.port)
             if on_ready is not None:
                 on_ready(self.port)
             self._inference_loop()
-        except KeyboardInterrupt:
-            log.info("stopping")
+            if self._interrupted:
+                log.info("stopping")
         finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
             self.shutdown()
 
     def shutdown(self) -> None:
