@@ -207,6 +207,57 @@ def test_the_serve_command_answers_on_its_port_and_stops_on_ctrl_c_or_sigterm(ch
         assert proc.wait(30) == 0
 
 
+def test_a_second_ctrl_c_stops_a_server_stuck_in_an_inference_and_its_client_is_not_left_waiting(checkpoint):
+    import os
+    import signal
+
+    from websockets.exceptions import ConnectionClosedOK
+
+    srv = PolicyServer(load_policy(checkpoint), ServerConfig(port=0))
+    entered = threading.Event()
+
+    def stuck(obs, seed):  # an inference that would take a minute
+        entered.set()
+        time.sleep(60)
+
+    srv._infer = stuck
+    replies, errors = [], []
+
+    def client(port):
+        try:
+            with PolicyClient(f"ws://127.0.0.1:{port}") as c:
+                replies.append(c.infer(_obs(seed=1), seed=0))
+        except Exception as e:
+            errors.append(e)
+
+    def interrupt():
+        assert entered.wait(30)
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.5)
+        assert srv._interrupted and srv._looping  # the first Ctrl-C waits for the inference to end
+        os.kill(os.getpid(), signal.SIGINT)
+
+    threads = []
+    previous = signal.getsignal(signal.SIGINT)
+
+    def on_ready(port):
+        threads.extend([threading.Thread(target=client, args=(port,)), threading.Thread(target=interrupt)])
+        for t in threads:
+            t.start()
+
+    t0 = time.perf_counter()
+    with pytest.raises(KeyboardInterrupt):
+        srv.serve_forever(on_ready=on_ready)
+    assert time.perf_counter() - t0 < 30  # not the 60 s of the stuck inference
+    for t in threads:
+        t.join(30)
+    # the error reply, or the close that shutdown sends when it wins the race with that reply
+    assert not replies and len(errors) == 1, errors
+    e = errors[0]
+    assert "shutting down" in str(e) if isinstance(e, ServerError) else isinstance(e, ConnectionClosedOK), e
+    assert signal.getsignal(signal.SIGINT) is previous
+
+
 def test_a_frame_past_the_hard_cap_closes_only_its_own_connection(server):
     from websockets.exceptions import ConnectionClosed
 

@@ -215,9 +215,13 @@ def _serve(args: argparse.Namespace) -> int:
         times = server.warmup()
         print(f"warmup: {len(times)} inferences, " + ", ".join(f"{t:.0f}" for t in times) + " ms", flush=True)
     m = server.metadata
-    server.serve_forever(on_ready=lambda port: print(
-        f"serving {m['policy']} (state {m['state_dim']}, {m['n_obs_steps']} obs steps, {m['n_points']} points "
-        f"-> {m['horizon']} x {m['action_dim']} actions) on ws://{args.host}:{port}", flush=True))
+    try:
+        server.serve_forever(on_ready=lambda port: print(
+            f"serving {m['policy']} (state {m['state_dim']}, {m['n_obs_steps']} obs steps, {m['n_points']} points "
+            f"-> {m['horizon']} x {m['action_dim']} actions) on ws://{args.host}:{port}", flush=True))
+    except KeyboardInterrupt:  # a second Ctrl-C while an inference ran
+        print("stopped in the middle of an inference", file=sys.stderr)
+        return 130
     return 0
 
 

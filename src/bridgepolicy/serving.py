@@ -231,6 +231,9 @@ class PolicyServer:
                     future.set_result((chunk, (t1 - t_queued) * 1e3, (time.perf_counter() - t1) * 1e3))
                 except Exception as e:
                     future.set_exception(e)
+                except BaseException:  # a second Ctrl-C during the inference: answer the client, then stop
+                    future.set_exception(RuntimeError("the server is shutting down"))
+                    raise
         finally:
             self._looping = False
             while not self._jobs.empty():  # answer whatever is left rather than leave clients waiting
@@ -348,8 +351,11 @@ class PolicyServer:
         """Listen, and run every inference on the calling thread, until interrupted (Ctrl-C or SIGTERM).
         ``on_ready(port)`` is called once the socket listens."""
         # Ctrl-C and SIGTERM end the loop between two inferences. A KeyboardInterrupt raised at an arbitrary
-        # point could leave the job queue's lock held and hang the shutdown that follows.
+        # point could leave the job queue's lock held and hang the shutdown that follows. A second signal,
+        # while an inference still runs, raises KeyboardInterrupt there: the way out of a stuck inference.
         def stop(signum, frame) -> None:
+            if self._interrupted:
+                raise KeyboardInterrupt
             self._interrupted = True
 
         self._interrupted = False
