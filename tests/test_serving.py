@@ -230,11 +230,13 @@ def test_a_second_ctrl_c_stops_a_server_stuck_in_an_inference_and_its_client_is_
         except Exception as e:
             errors.append(e)
 
+    after_first = []
+
     def interrupt():
-        assert entered.wait(30)
+        entered.wait(30)
         os.kill(os.getpid(), signal.SIGINT)
         time.sleep(0.5)
-        assert srv._interrupted and srv._looping  # the first Ctrl-C waits for the inference to end
+        after_first.append((srv._interrupted, srv._looping))
         os.kill(os.getpid(), signal.SIGINT)
 
     threads = []
@@ -249,6 +251,7 @@ def test_a_second_ctrl_c_stops_a_server_stuck_in_an_inference_and_its_client_is_
     with pytest.raises(KeyboardInterrupt):
         srv.serve_forever(on_ready=on_ready)
     assert time.perf_counter() - t0 < 30  # not the 60 s of the stuck inference
+    assert after_first == [(True, True)]  # the first Ctrl-C only asked the loop to stop after the inference
     for t in threads:
         t.join(30)
     # the error reply, or the close that shutdown sends when it wins the race with that reply
