@@ -219,6 +219,7 @@ class PolicyServer:
     def _inference_loop(self) -> None:
         """Serve queued inferences on the calling thread until shutdown."""
         self._looping = True
+        future = None
         try:
             while not self._stop.is_set() and not self._interrupted:
                 try:
@@ -231,14 +232,15 @@ class PolicyServer:
                     future.set_result((chunk, (t1 - t_queued) * 1e3, (time.perf_counter() - t1) * 1e3))
                 except Exception as e:
                     future.set_exception(e)
-                except BaseException:  # a second Ctrl-C during the inference: answer the client, then stop
-                    future.set_exception(RuntimeError("the server is shutting down"))
-                    raise
         finally:
             self._looping = False
-            while not self._jobs.empty():  # answer whatever is left rather than leave clients waiting
-                future = self._jobs.get_nowait()[0]
-                future.set_exception(RuntimeError("the server is shutting down"))
+            # answer the inference cut short by a second Ctrl-C, and whatever is queued, rather than leave
+            # clients waiting
+            unanswered = [future] if future is not None and not future.done() else []
+            while not self._jobs.empty():
+                unanswered.append(self._jobs.get_nowait()[0])
+            for f in unanswered:
+                f.set_exception(RuntimeError("the server is shutting down"))
 
     def _validate(self, request: dict) -> tuple[dict[str, np.ndarray], bool, int | None, bool]:
         c = self.policy.config
