@@ -49,7 +49,8 @@ def test_a_suite_runs_skips_finished_cells_and_reports(tmp_path, capsys):
     assert [f.name for f in files] == ["reach__BridgePolicy__seed0.json", "reach__DP3__seed0.json"]
     rec = json.loads(files[0].read_text())
     assert rec["method"] == "BridgePolicy" and rec["config"]["head"] == "bridge" and rec["config"]["steps"] == 4
-    assert 0 <= rec["final_success_rate"] <= 1 and rec["versions"]["torch"] == "2.13.0+cpu"
+    final_eval = json.loads((root / "runs" / "smoke" / "reach__BridgePolicy__seed0" / "eval" / "eval.json").read_text())
+    assert rec["final_success_rate"] == final_eval["success_rate"] and rec["versions"]["torch"] == "2.13.0+cpu"
     assert rec["dataset"]["episodes"] == 2 and rec["cell_seconds"] > 0 and rec["steps_this_run"] == 4
     # each suite trains in its own folder: a cell of the same task, method and seed in another suite
     # (a longer budget, say) must not resume from this one's checkpoints

@@ -45,6 +45,7 @@ def test_regression_head_averages_the_modes(coverage):
     assert stats["rms_to_nearest_mode"] > 0.55
 
 
+@pytest.mark.slow
 def test_flow_head_splits_the_modes_and_lands_on_them_with_one_step_per_segment(trained):
     """FlowPolicy's recipe (2 segments, 1 NFE) extrapolates the first segment's velocity to t = 1. Its
     trajectories bend towards the modes only late, so the one-step samples split into the two modes in

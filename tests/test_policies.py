@@ -138,11 +138,11 @@ def test_select_action_queues_n_action_steps_from_the_chunk(head, batch):
     actions = [p.select_action(obs, torch.Generator().manual_seed(4)) for _ in range(4)]
     # executed actions are chunk[:, n_obs_steps - 1 : n_obs_steps - 1 + n_action_steps]
     assert torch.equal(torch.stack(actions, 1), chunk[:, 1:5])
-    assert len(p._action_queue) == 0
+    assert p.queued_actions == 0
     p.select_action(obs)  # a fifth call samples a new chunk
-    assert len(p._action_queue) == 3
+    assert p.queued_actions == 3
     p.reset()
-    assert len(p._action_queue) == 0
+    assert p.queued_actions == 0
 
 
 def test_select_action_with_single_step_observations_pads_the_history_with_the_first(batch):
@@ -152,6 +152,34 @@ def test_select_action_with_single_step_observations_pads_the_history_with_the_f
     stacked = {k: v.unsqueeze(1).repeat(1, 2, *([1] * (v.dim() - 1))) for k, v in first.items()}
     assert torch.equal(a, p.predict_action_chunk(stacked)[:, 1])
     assert a.shape == (4, 4)
+
+
+def test_select_action_keeps_copies_so_a_reused_camera_buffer_gives_the_same_actions(batch):
+    p = small_policy("regression").eval()
+    frames = [{k: v[:, i].clone() for k, v in obs_of(batch).items()} for i in range(2)] * 3
+    fresh = [p.select_action(f) for f in frames]
+    p.reset()
+    buffer = {k: torch.empty_like(v) for k, v in frames[0].items()}
+    reused = []
+    for f in frames:  # one buffer refilled in place each step, as a camera driver does
+        for k in buffer:
+            buffer[k].copy_(f[k])
+        reused.append(p.select_action(buffer))
+    assert all(torch.equal(a, b) for a, b in zip(fresh, reused))
+
+
+def test_a_rejected_frame_is_not_kept_and_a_new_batch_size_needs_reset(batch):
+    p = small_policy("regression").eval()
+    good = {k: v[:, 0] for k, v in obs_of(batch).items()}
+    first = p.select_action(good)
+    bad = {**good, "observation.state": torch.full_like(good["observation.state"], float("nan"))}
+    for _ in range(2):  # while queued actions are served, a bad frame is still refused on arrival
+        with pytest.raises(ValueError, match="NaN or inf"):
+            p.select_action(bad)
+    p.reset()
+    assert torch.equal(p.select_action(good), first)  # the bad frames left nothing behind
+    with pytest.raises(ValueError, match="call reset"):
+        p.select_action({k: v[:2] for k, v in good.items()})
 
 
 def test_numpy_observations_are_accepted(batch):

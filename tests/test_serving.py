@@ -90,7 +90,7 @@ def test_concurrent_clients_lose_no_request(server):
                 for i in range(per_client):
                     t0 = time.perf_counter()
                     reply = client.infer(_obs(seed=100 * k + i), seed=i)
-                    latencies.append((time.perf_counter() - t0) * 1e3)
+                    latencies.append(((time.perf_counter() - t0) * 1e3, reply["timing"]["total_ms"]))
                     answered.append((k, reply["id"]))
                     assert reply["action"].shape == (8, 4)
         except Exception as e:  # collected and asserted below
@@ -106,13 +106,14 @@ def test_concurrent_clients_lose_no_request(server):
     # every client got each of its request ids back, in order
     for k in range(clients):
         assert [i for c, i in answered if c == k] == list(range(per_client))
-    p50, p99 = np.percentile(latencies, [50, 99])
-    print(f"{clients} clients x {per_client} requests: p50 {p50:.1f} ms, p99 {p99:.1f} ms")
-    assert 0 < p50 <= p99
+    seen, served = np.array(latencies).T
+    print(f"{clients} clients x {per_client} requests: p50 {np.median(seen):.1f} ms at the client, "
+          f"{np.median(served):.1f} ms in the server")
+    # the server's own time of a request lies inside the time its client waited for the reply
+    assert (served > 0).all() and (served < seen).all()
     with PolicyClient(_url(server)) as client:
         stats = client.stats()
     assert stats["requests"] - before == clients * per_client
-    assert stats["p50_ms"] <= stats["p99_ms"]
 
 
 @pytest.mark.parametrize(
@@ -179,6 +180,7 @@ def test_warmup_runs_inferences_and_an_unfitted_policy_is_refused(checkpoint):
         PolicyServer(make_policy("bridge", n_points=64))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stop_signal", ["SIGINT", "SIGTERM"])
 def test_the_serve_command_answers_on_its_port_and_stops_on_ctrl_c_or_sigterm(checkpoint, stop_signal):
     import signal
@@ -220,7 +222,7 @@ def test_a_second_ctrl_c_stops_a_server_stuck_in_an_inference_and_its_client_is_
         entered.set()
         time.sleep(60)
 
-    srv._infer = stuck
+    srv.infer = stuck
     replies, errors = [], []
 
     def client(port):
@@ -236,7 +238,7 @@ def test_a_second_ctrl_c_stops_a_server_stuck_in_an_inference_and_its_client_is_
         entered.wait(30)
         os.kill(os.getpid(), signal.SIGINT)
         time.sleep(0.5)
-        after_first.append((srv._interrupted, srv._looping))
+        after_first.append((srv.stopping, srv.running))
         os.kill(os.getpid(), signal.SIGINT)
 
     threads = []

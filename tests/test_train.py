@@ -45,8 +45,10 @@ def test_every_head_trains_and_is_evaluated_in_the_simulator(demos, tmp_path, he
     assert result.steps == 4 and np.isfinite(result.history[-1]["loss"])
     ev = result.final_eval
     assert ev["episodes"] == 2 and [r["seed"] for r in ev["per_episode"]] == [100_000, 100_001]
-    assert 0.0 <= ev["success_rate"] <= 1.0 and len(ev["ci95"]) == 2
+    assert ev["success_rate"] == sum(r["success"] for r in ev["per_episode"]) / 2
+    assert ev["ci95"] == [round(x, 4) for x in wilson_interval(round(2 * ev["success_rate"]), 2)]
     summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary == result.summary  # the file is written for people; the code reads the result
     assert summary["head"] == head and summary["final_success_rate"] == ev["success_rate"]
     assert (tmp_path / "eval" / "eval.json").is_file()
     lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
@@ -60,6 +62,34 @@ def _online_and_ema(demos, out, **policy):
     result = train(tiny(demos, out, "bridge", steps=6, eval={"final": False}, policy=policy))
     online = torch.load(latest_checkpoint(out) / "training_state.pt", weights_only=True)["model"]
     return online, result.policy.state_dict()
+
+
+def test_held_out_episodes_give_a_validation_loss_at_every_checkpoint(demos, tmp_path):
+    from bridgepolicy.data.dataset import WindowDataset, split_episodes
+    from bridgepolicy.train import validation_loss
+
+    config = tiny(demos, tmp_path, "regression", steps=4, val_ratio=0.5, eval={"final": False})
+    train(config)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    val = {r["step"]: r["val/loss"] for r in rows if "val/loss" in r}
+    assert sorted(val) == [2, 4]  # checkpoint_every = 2
+    # the logged value is the online policy's loss on the held-out episode, recomputed from the checkpoint
+    policy = load_trained(latest_checkpoint(tmp_path))
+    policy.load_state_dict(torch.load(latest_checkpoint(tmp_path) / "training_state.pt", weights_only=True)["model"])
+    _, held_out = split_episodes(2, 0.5, config.seed)
+    windows = WindowDataset(load_dataset(demos), episodes=held_out, **policy.config.windows)
+    assert val[4] == pytest.approx(validation_loss(policy, windows, config, torch.device("cpu")), rel=1e-6)
+    assert val[2] != val[4]
+
+
+def test_gradient_clipping_bounds_the_step_that_adam_sees(demos, tmp_path):
+    clip = 1e-3
+    result = train(tiny(demos, tmp_path, "regression", steps=1, grad_clip=clip, eval={"final": False}))
+    assert result.history[0]["grad_norm"] > clip  # the norm before clipping is logged
+    state = torch.load(latest_checkpoint(tmp_path) / "training_state.pt", weights_only=True)["optimizer"]["state"]
+    # after one step Adam's first moment is (1 - beta1) times the clipped gradient
+    first_moment = torch.sqrt(sum(s["exp_avg"].pow(2).sum() for s in state.values()))
+    assert first_moment.item() == pytest.approx((1 - 0.95) * clip, rel=1e-4)
 
 
 def test_the_ema_policy_covers_every_module_used_at_inference(demos, tmp_path):
@@ -167,6 +197,7 @@ def _torchrun(args, nproc, env):
     return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
 
 
+@pytest.mark.slow
 def test_two_processes_with_ddp_match_one_process_with_the_same_global_batch(demos, tmp_path):
     """Regression head (no sampling noise), 4 steps of a global batch of 16: 2 x 8 under gloo vs 1 x 16."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -186,6 +217,7 @@ def test_two_processes_with_ddp_match_one_process_with_the_same_global_batch(dem
     assert s["processes"] == 2 and s["steps"] == 4
 
 
+@pytest.mark.slow
 def test_the_run_job_writes_a_report_with_curve_success_and_rollouts(tmp_path, capsys):
     from bridgepolicy.cli import main
 
@@ -200,8 +232,12 @@ def test_the_run_job_writes_a_report_with_curve_success_and_rollouts(tmp_path, c
     assert len(list((tmp_path / "train" / "eval").glob("rollout_*.gif"))) == 2
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["steps"] == 4 and summary["task"] == "reach" and summary["final_success_ci95"]
-    # a second run reuses the demonstrations and the finished training
+    # a second run reuses the demonstrations and the finished training: no step is trained again
+    data_mtime = (tmp_path / "reach.zarr").stat().st_mtime_ns
     assert main(args) == 0
+    again = json.loads((tmp_path / "summary.json").read_text())
+    assert again["steps"] == 4 and again["steps_this_run"] == 0
+    assert (tmp_path / "reach.zarr").stat().st_mtime_ns == data_mtime
 
 
 def test_the_eval_command_evaluates_a_run_in_the_environment_of_its_data(demos, tmp_path, capsys):

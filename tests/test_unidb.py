@@ -9,6 +9,7 @@ from bridgepolicy import unidb
 from bridgepolicy.unidb import UniDBSchedule
 
 S = UniDBSchedule()
+TEN_STEPS = S.timesteps(10)  # the paper's grid: 100, 90, ..., 10, 0
 
 
 def test_cosine_theta_schedule_matches_reference_values():
@@ -106,7 +107,7 @@ def test_sampler_with_perfect_x0_reproduces_the_marginal_statistics():
         seen[int(t[0])] = a_t.clone()
         return a0.expand_as(a_t)
 
-    out = unidb.sample(x0_fn, aT, nfe=10, generator=torch.Generator().manual_seed(0))
+    out = unidb.sample(x0_fn, aT, TEN_STEPS, generator=torch.Generator().manual_seed(0))
     assert torch.allclose(out, a0.expand_as(out), atol=1e-12)  # last step is noise-free, lands on a0
     for t in (80, 50, 20):
         m, s = (c.item() for c in S.marginal_coeffs(torch.tensor([t])))
@@ -126,7 +127,7 @@ def test_q_sample_and_sample_are_finite_at_both_ends_in_any_batch_shape(dtype):
     assert torch.allclose(unidb.q_sample(a0, aT, torch.zeros(3, dtype=torch.long), torch.randn_like(a0)), a0)
     xT = unidb.q_sample(a0, aT, torch.full((3,), 100), torch.randn_like(a0))
     assert (xT - aT).abs().max().item() < 1e-6
-    out = unidb.sample(lambda a, t: torch.tanh(a), aT, nfe=10)
+    out = unidb.sample(lambda a, t: torch.tanh(a), aT, TEN_STEPS)
     assert out.shape == aT.shape and out.dtype == dtype and torch.isfinite(out).all()
 
 
@@ -138,12 +139,27 @@ def test_sample_calls_x0_fn_with_integer_steps_and_is_seeded():
         return 0.5 * a
 
     aT = torch.randn(4, 8, 2)
-    a = unidb.sample(x0_fn, aT, nfe=10, generator=torch.Generator().manual_seed(1))
-    b = unidb.sample(x0_fn, aT, nfe=10, generator=torch.Generator().manual_seed(1))
-    c = unidb.sample(x0_fn, aT, nfe=10, generator=torch.Generator().manual_seed(2))
+    a = unidb.sample(x0_fn, aT, TEN_STEPS, generator=torch.Generator().manual_seed(1))
+    b = unidb.sample(x0_fn, aT, TEN_STEPS, generator=torch.Generator().manual_seed(1))
+    c = unidb.sample(x0_fn, aT, TEN_STEPS, generator=torch.Generator().manual_seed(2))
     assert torch.equal(a, b) and not torch.equal(a, c)
     assert [int(t[0]) for t in calls[:10]] == [100, 90, 80, 70, 60, 50, 40, 30, 20, 10]
     assert calls[0].shape == (4,) and calls[0].dtype == torch.long
+
+
+def test_sample_follows_any_decreasing_grid_and_reports_each_update_to_its_callback():
+    aT = torch.randn(3, 8, 2)
+    seen = []
+    out = unidb.sample(lambda a, t: torch.zeros_like(a), aT, [100, 70, 20, 0], callback=seen.append)
+    assert [(u["i"], u["s"], u["t"]) for u in seen] == [(0, 100, 70), (1, 70, 20), (2, 20, 0)]
+    assert torch.equal(seen[-1]["a_t"], out)
+    # with x0 = 0 the last (noise-free) update leaves c_T a_T: the coefficient of a_T from 20 to 0
+    c_s, c_x0, c_T, delta = S.update_coeffs(20, 0)
+    assert delta == 0.0
+    torch.testing.assert_close(out, c_s * seen[1]["a_t"] + c_T * aT)
+    for bad in ([90, 0], [100, 50], [100, 50, 50, 0], [100]):
+        with pytest.raises(ValueError, match="decrease strictly"):
+            unidb.sample(lambda a, t: a, aT, bad)
 
 
 def test_bad_arguments_are_refused_with_clear_errors():

@@ -184,7 +184,7 @@ def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_d
     overrides = cell_overrides(suite, cell)
     config = preset(suite.preset, dataset=str(data), out=str(work_dir / cell.id), progress=False, **overrides)
     result = train(config, resume=True)
-    summary = json.loads((Path(config.out) / "summary.json").read_text())
+    summary = result.summary
     record = {
         "suite": suite.name,
         "cell": cell.id,
@@ -226,12 +226,12 @@ def run_suite(
     is done, a cell starts while time is left). Stopping between cells loses nothing."""
     todo = [c for c in shard(cells(suite, sweep), shard_spec) if not result_path(results_dir, c).exists()]
     _git_commit()  # before the first cell: a commit made while the suite runs is not the code running
-    times = [r["cell_seconds"] for r in load_results(results_dir) if ran_in_one_go(r)]
+    finished = load_results(results_dir)
     t0, done = time.perf_counter(), []
     for k, cell in enumerate(todo[:limit] if limit else todo):
         if minutes is not None:
             left = minutes * 60 - (time.perf_counter() - t0)
-            need = statistics.median(times) if times else 0.0
+            need = CellCosts.of(finished).median_cell_seconds or 0.0
             if need >= left:
                 n = len(todo) - k
                 print(f"bench {suite.name}: stopping with {n} cell{'s' * (n != 1)} to do: the next would take about "
@@ -242,8 +242,7 @@ def run_suite(
         print(f"  final {rec['final_success_rate']:.2f}  best5 {rec['best5_success_rate']:.2f}  "
               f"{rec['cell_seconds']:.0f} s", flush=True)
         done.append(rec)
-        if ran_in_one_go(rec):
-            times.append(rec["cell_seconds"])
+        finished.append(rec)
     return done
 
 
@@ -262,7 +261,7 @@ def suite_status(
         if result.exists():
             rec = json.loads(result.read_text())
             row.update(state="done", final=rec["final_success_rate"], best5=rec["best5_success_rate"],
-                       seconds=rec["cell_seconds"], one_go=ran_in_one_go(rec))
+                       seconds=rec["cell_seconds"], record=rec)
         elif (ckpt := latest_checkpoint(work_dir / cell.id)) is not None:
             row.update(state="started", step=int(ckpt.name.removeprefix("step_")))
         rows.append(row)
@@ -272,6 +271,40 @@ def suite_status(
 def ran_in_one_go(record: dict[str, Any]) -> bool:
     """Whether a cell ran all its steps in one run, so that its ``cell_seconds`` is the whole cell's cost."""
     return record.get("steps_this_run") == record["config"]["steps"]
+
+
+@dataclass
+class CellCosts:
+    """What finished cells cost. Medians count only the cells that ran all their steps in one go (a resumed
+    cell's seconds are only those of the run that finished it); the total counts every cell so."""
+
+    cells: int
+    whole_cells: int  # cells that ran in one go
+    median_cell_seconds: float | None
+    median_step_seconds: dict[str, float]  # per method
+    median_final_eval_seconds: float | None
+    total_seconds: float
+    cpus: list[str]
+
+    @classmethod
+    def of(cls, records: list[dict[str, Any]]) -> "CellCosts":
+        whole = [r for r in records if ran_in_one_go(r)]
+        per_method: dict[str, list[float]] = {}
+        for r in whole:
+            per_method.setdefault(r["method"], []).append(r["seconds_per_step"])
+        evals = [r["final_eval_seconds"] for r in whole if r.get("final_eval_seconds")]
+        return cls(
+            cells=len(records), whole_cells=len(whole),
+            median_cell_seconds=statistics.median(r["cell_seconds"] for r in whole) if whole else None,
+            median_step_seconds={m: statistics.median(v) for m, v in per_method.items()},
+            median_final_eval_seconds=statistics.median(evals) if evals else None,
+            total_seconds=sum(r.get("cell_seconds", 0.0) for r in records),
+            cpus=sorted({str(r.get("machine", {}).get("cpus")) for r in records}),
+        )
+
+    def hours_for(self, n_cells: int) -> float | None:
+        """The hours n more cells take at the median cell so far (None before any cell ran in one go)."""
+        return None if self.median_cell_seconds is None else n_cells * self.median_cell_seconds / 3600
 
 
 def load_results(results_dir: Path) -> list[dict[str, Any]]:

@@ -11,8 +11,9 @@ from typing import Any
 
 import numpy as np
 
-from bridgepolicy.bench import Suite, load_results, ran_in_one_go
+from bridgepolicy.bench import CellCosts, Suite, load_results
 from bridgepolicy.envs.tasks import DIFFICULTY, difficulty_of
+from bridgepolicy.viz import figure
 
 GROUP_TITLES = {"easy": "Easy", "medium": "Medium", "hard": "Hard", "very_hard": "Very Hard"}
 
@@ -109,23 +110,26 @@ def dataset_fingerprints(records: list[dict[str, Any]]) -> dict[str, str]:
 
 
 def compute_cost(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
-    """What the cells cost: the median cell (of those that ran all their steps in one go, so that no resume
-    splits them), the median seconds per training step per method, and the total over every cell done
-    (a resumed cell counts only the run that finished it)."""
-    whole = [r for r in records if ran_in_one_go(r)]
-    if not whole:
+    """The protocol's line on what the cells cost (``bench.CellCosts``)."""
+    cost = CellCosts.of(records)
+    if cost.median_cell_seconds is None:
         return []
-    per_step = {m: np.median([r["seconds_per_step"] for r in whole if r["method"] == m]) for m in suite.methods
-                if any(r["method"] == m for r in whole)}
-    evals = [r["final_eval_seconds"] for r in whole if r.get("final_eval_seconds")]
-    cpus = sorted({str(r.get("machine", {}).get("cpus")) for r in records})
+    per_step = ", ".join(f"{m} {cost.median_step_seconds[m]:.2f}" for m in suite.methods if m in cost.median_step_seconds)
+    evals = cost.median_final_eval_seconds
     return [
-        f"- compute ({'/'.join(cpus)} CPUs, float32): a median cell took "
-        f"{np.median([r['cell_seconds'] for r in whole]) / 60:.1f} min ({len(whole)} cells that ran in one go); "
-        "median seconds per training step " + ", ".join(f"{m} {v:.2f}" for m, v in per_step.items())
-        + (f"; the final evaluation a median {np.median(evals):.0f} s" if evals else "")
-        + f"; the {len(records)} cells done took {sum(r['cell_seconds'] for r in records) / 3600:.1f} h in all;",
+        f"- compute ({'/'.join(cost.cpus)} CPUs, float32): a median cell took {cost.median_cell_seconds / 60:.1f} min "
+        f"({cost.whole_cells} cells that ran in one go); median seconds per training step {per_step}"
+        + (f"; the final evaluation a median {evals:.0f} s" if evals else "")
+        + f"; the {cost.cells} cells done took {cost.total_seconds / 3600:.1f} h in all;",
     ]
+
+
+def _header(suite: Suite, records: list[dict[str, Any]], title: str, detail: str = "") -> list[str]:
+    """The title, the suite's description, and how many of its cells the page is made of."""
+    n_cells = len(suite.tasks) * len(suite.methods) * len(suite.seeds)
+    return [f"# {title}: suite `{suite.name}`", "", suite.description, "",
+            f"Cells done: {len(records)} of {n_cells}{detail}. Made by `bridgepolicy bench --suite {suite.name}` and "
+            f"`bridgepolicy bench-report --suite {suite.name}`."]
 
 
 def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) -> Path:
@@ -138,15 +142,9 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
     _, episodes = _evaluation(suite)
     final, best = _table(records, "final_success_rate"), _table(records, "best5_success_rate")
     fingerprints = dataset_fingerprints(records)
-    n_cells = len(suite.tasks) * len(suite.methods) * len(suite.seeds)
     lines = [
-        f"# Benchmark results: suite `{suite.name}`",
-        "",
-        suite.description,
-        "",
-        f"Cells done: {len(records)} of {n_cells} ({len(suite.tasks)} tasks x {len(suite.methods)} methods x "
-        f"{len(suite.seeds)} seeds). Made by `bridgepolicy bench --suite {suite.name}` and "
-        f"`bridgepolicy bench-report --suite {suite.name}`.",
+        *_header(suite, records, "Benchmark results",
+                 f" ({len(suite.tasks)} tasks x {len(suite.methods)} methods x {len(suite.seeds)} seeds)"),
         "",
         "## Protocol",
         "",
@@ -393,14 +391,13 @@ def _verdicts(suite: Suite, final: dict[str, dict[str, list[float]]], ours: str 
 def _plot(suite: Suite, final: dict[str, dict[str, list[float]]], png: Path) -> None:
     """Bars of our final success (mean ± std over seeds), a circle for every seed's cell (so that 0.00 is
     not mistaken for "not run"), and the paper's number for the same task and method as a diamond."""
-    import matplotlib
+    with figure(png, (max(8, 1.3 * len(suite.tasks)), 4.4)) as (fig, ax):
+        _draw_bars(suite, final, paper_results(), ax)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    tasks, methods, paper = list(suite.tasks), list(suite.methods), paper_results()
+def _draw_bars(suite: Suite, final: dict[str, dict[str, list[float]]], paper: dict, ax) -> None:
+    tasks, methods = list(suite.tasks), list(suite.methods)
     width = 0.8 / len(methods)
-    fig, ax = plt.subplots(figsize=(max(8, 1.3 * len(tasks)), 4.4))
     x = np.arange(len(tasks))
     for i, m in enumerate(methods):
         mean = np.array([np.mean(final[m][t]) if final[m][t] else np.nan for t in tasks])
@@ -421,10 +418,6 @@ def _plot(suite: Suite, final: dict[str, dict[str, list[float]]], png: Path) -> 
     n = max((len(v) for per in final.values() for v in per.values()), default=0)
     ax.set_title(f"suite {suite.name}: final success, mean ± std over seeds (up to {n}) and each seed",
                  fontsize=10, pad=24)
-    fig.tight_layout()
-    png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=100)
-    plt.close(fig)
 
 
 def curve_points(record: dict[str, Any]) -> list[tuple[int, float]]:
@@ -442,12 +435,10 @@ def _write_curve(suite: Suite, records: list[dict[str, Any]], out_md: Path) -> P
         for step, rate in curve_points(r):
             curves[r["method"]][step].append(rate)
     steps = sorted({s for c in curves.values() for s in c})
-    n_cells = len(suite.tasks) * len(suite.methods) * len(suite.seeds)
     n_episodes, episodes = _evaluation(suite)
     lines = [
-        f"# Learning curve: suite `{suite.name}`", "", suite.description, "",
-        f"Cells done: {len(records)} of {n_cells}. Made by `bridgepolicy bench --suite {suite.name}` and "
-        f"`bridgepolicy bench-report --suite {suite.name}`. Task: {', '.join(suite.tasks)}; "
+        *_header(suite, records, "Learning curve"),
+        f"Task: {', '.join(suite.tasks)}; "
         f"{suite.episodes} demonstrations, {suite.n_points} points, preset `{suite.preset}` with "
         f"{json.dumps(suite.train)}. The learning rate follows one cosine schedule over the whole run, so "
         "the success at step 1000 here is not that of a 1000-step run.", "",
@@ -476,24 +467,15 @@ def _write_curve(suite: Suite, records: list[dict[str, Any]], out_md: Path) -> P
 
 
 def _plot_curve(suite: Suite, curves: dict[str, dict[int, list[float]]], png: Path, n_episodes: int) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for method in suite.methods:
-        if method not in curves:
-            continue
-        steps = sorted(curves[method])
-        ax.plot(steps, [np.mean(curves[method][s]) for s in steps], marker="o", label=method)
-    ax.set_xlabel("gradient steps")
-    ax.set_ylabel(f"success rate ({n_episodes} episodes)")
-    ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title(f"{', '.join(suite.tasks)}: success against training steps")
-    fig.tight_layout()
-    png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=100)
-    plt.close(fig)
+    with figure(png, (7, 4)) as (fig, ax):
+        for method in suite.methods:
+            if method not in curves:
+                continue
+            steps = sorted(curves[method])
+            ax.plot(steps, [np.mean(curves[method][s]) for s in steps], marker="o", label=method)
+        ax.set_xlabel("gradient steps")
+        ax.set_ylabel(f"success rate ({n_episodes} episodes)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        ax.set_title(f"{', '.join(suite.tasks)}: success against training steps")

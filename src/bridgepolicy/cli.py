@@ -5,12 +5,37 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from typing import Callable
+
+Handler = Callable[[argparse.Namespace], int]
+# name -> (help, the function that adds its arguments, the handler); filled by @command in reading order
+COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Handler]] = {}
 
 
+def command(name: str, help_text: str, arguments: Callable[[argparse.ArgumentParser], None]):
+    """Register a subcommand: its handler, with the function that declares its arguments beside it."""
+    def register(handler: Handler) -> Handler:
+        COMMANDS[name] = (help_text, arguments, handler)
+        return handler
+
+    return register
+
+
+def _smoke_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--head", default="bridge", help="a policy head (`bridgepolicy info` lists them) or all")
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="outputs/smoke")
+
+
+@command("smoke", "train a head briefly on synthetic two-mode data and check it", _smoke_arguments)
 def _smoke(args: argparse.Namespace) -> int:
+    from bridgepolicy.policies import POLICIES
     from bridgepolicy.smoke import run_smoke
 
-    heads = ["bridge", "diffusion", "flow", "regression"] if args.head == "all" else [args.head]
+    heads = list(POLICIES) if args.head == "all" else [args.head]
+    if unknown := [h for h in heads if h not in POLICIES]:
+        raise ValueError(f"unknown policy head {unknown[0]!r}; expected one of {sorted(POLICIES)} or 'all'")
     for head in heads:
         print(f"smoke: training {head!r} on the synthetic two-mode problem for {args.steps} steps ...", flush=True)
         result = run_smoke(head, args.steps, args.out, args.seed)
@@ -21,6 +46,11 @@ def _smoke(args: argparse.Namespace) -> int:
     return 0
 
 
+def _info_arguments(p: argparse.ArgumentParser) -> None:
+    """No arguments."""
+
+
+@command("info", "print the parameter count of every head and U-Net preset", _info_arguments)
 def _info(args: argparse.Namespace) -> int:
     from bridgepolicy.networks.unet import UNET_PRESETS
     from bridgepolicy.policies import POLICIES, make_policy
@@ -38,6 +68,20 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _collect_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", required=True, help="e.g. drawer-open (v3 and paper names are accepted)")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--out", required=True, help="path of the zarr dataset to write")
+    p.add_argument("--seed", type=int, default=0, help="first episode seed; later episodes use the next seeds")
+    p.add_argument("--max-attempts", type=int, default=None, help="give up after this many tries (3 x episodes)")
+    p.add_argument("--n-points", type=int, default=512)
+    p.add_argument("--camera", default="corner2")
+    p.add_argument("--save-image", action="store_true", help="also store the RGB frames (data/img)")
+    p.add_argument("--save-depth", action="store_true", help="also store the depth frames (data/depth)")
+    p.add_argument("--overwrite", action="store_true")
+
+
+@command("collect", "record successful expert demonstrations of a MetaWorld task", _collect_arguments)
 def _collect(args: argparse.Namespace) -> int:
     from bridgepolicy.data.collect import CollectConfig, collect
     from bridgepolicy.envs.metaworld import MetaWorldConfig
@@ -53,6 +97,16 @@ def _collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _show_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("path", nargs="?", help="a dataset written by collect")
+    p.add_argument("--task", help="render a live episode of this task's expert instead")
+    p.add_argument("--frames", type=int, default=3)
+    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="outputs/show.png")
+
+
+@command("show", "picture a dataset or a live task: camera image beside the point cloud", _show_arguments)
 def _show(args: argparse.Namespace) -> int:
     from bridgepolicy import viz
 
@@ -69,49 +123,60 @@ def _show(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_sets(pairs: list[str]) -> dict:
-    """--set a.b=value pairs -> nested dict; values parse as JSON when they can (numbers, lists, true)."""
-    from bridgepolicy.configs import set_dotted
-
-    out: dict = {}
-    for pair in pairs:
-        if "=" not in pair:
-            raise ValueError(f"--set expects KEY=VALUE, got {pair!r}")
-        key, raw = pair.split("=", 1)
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        set_dotted(out, key, value)
-    return out
+def _train_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--head", help="the policy head (default bridge; `bridgepolicy info` lists them)")
+    p.add_argument("--preset", default="cpu", help="cpu (default) or paper")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--out")
+    p.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
+    p.add_argument("--no-eval", action="store_true", help="skip the final evaluation in the simulator")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config value, e.g. --set lr=3e-4 --set policy.unet=simple --set eval.episodes=5")
 
 
+@command("train", "train a policy head on a demonstration dataset", _train_arguments)
 def _train(args: argparse.Namespace) -> int:
+    from bridgepolicy.configs import parse_assignments
     from bridgepolicy.train import preset, train
 
-    overrides = _parse_sets(args.set)
+    overrides = parse_assignments(args.set)
     for key in ("dataset", "head", "steps", "out", "seed"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
     if args.no_eval:
         overrides.setdefault("eval", {})["final"] = False
     result = train(preset(args.preset, **overrides), resume=args.resume)
-    print(json.dumps(json.loads((result.out / "summary.json").read_text()) if (result.out / "summary.json").exists() else {}))
+    print(json.dumps(result.summary))
     return 0
 
 
+def _eval_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("checkpoint", help="a run folder, a checkpoint folder or a policy folder")
+    p.add_argument("--task", help="default: the task of the run's dataset (or of --dataset)")
+    p.add_argument("--dataset", help="evaluate in the environment this dataset was collected in "
+                                     "(default: the dataset the run was trained on)")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--envs", type=int, default=10, help="environments stepped in lockstep")
+    p.add_argument("--seed", type=int, default=100_000)
+    p.add_argument("--gifs", type=int, default=0)
+    p.add_argument("--out", default="outputs/eval")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="environment config overrides")
+
+
+@command("eval", "roll out a trained policy in MetaWorld and report its success rate", _eval_arguments)
 def _eval(args: argparse.Namespace) -> int:
-    from bridgepolicy.configs import from_dict
+    from pathlib import Path
+
+    from bridgepolicy.configs import from_dict, parse_assignments
+    from bridgepolicy.data.dataset import load_dataset
     from bridgepolicy.envs.metaworld import MetaWorldConfig
     from bridgepolicy.evaluate import env_config_for, evaluate
     from bridgepolicy.train import load_trained
 
-    from pathlib import Path
-
-    from bridgepolicy.data.dataset import load_dataset
-
     policy = load_trained(args.checkpoint)
-    env = _parse_sets(args.set)
+    env = parse_assignments(args.set)
     if args.task:
         env["task"] = args.task
     dataset = args.dataset
@@ -129,12 +194,23 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task")
+    p.add_argument("--head")
+    p.add_argument("--episodes", type=int)
+    p.add_argument("--preset")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--out", default="outputs/run")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="training config overrides")
+
+
+@command("run", "the main job: collect demos, train BridgePolicy, evaluate, write a report", _run_arguments)
 def _run(args: argparse.Namespace) -> int:
-    from bridgepolicy.configs import from_dict
+    from bridgepolicy.configs import from_dict, parse_assignments
     from bridgepolicy.pipeline import RunConfig, run
 
     cfg = {k: v for k, v in vars(args).items() if k in ("task", "head", "episodes", "out", "seed", "preset") and v is not None}
-    sets = _parse_sets(args.set)
+    sets = parse_assignments(args.set)
     if sets:
         cfg["train"] = sets
     summary = run(from_dict(RunConfig, cfg))
@@ -144,16 +220,26 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--suite", default="cpu8", help="a suite of bridgepolicy.bench.SUITES (default: cpu8)")
+    p.add_argument("--shard", help="I/N: take the cells whose index modulo N is I")
+    p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2", help="cross the cells with config values")
+    p.add_argument("--limit", type=int, help="run at most this many cells now")
+    p.add_argument("--minutes", type=float, help="start no cell that would end (at the median cell time so far) "
+                   "more than this many minutes from now")
+    p.add_argument("--root", default="benchmarks", help="results/SUITE, data/ and runs/SUITE live here")
+    p.add_argument("--list", action="store_true", help="print where each cell stands (done, started, todo); run nothing")
+
+
+@command("bench", "run the missing cells of a benchmark suite (resumable, shardable)", _bench_arguments)
 def _bench(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from bridgepolicy.bench import get_suite, run_suite, suite_status
+    from bridgepolicy.configs import parse_sweep
 
     suite = get_suite(args.suite)
-    sweep = {}
-    for spec in args.sweep:
-        key, _, values = spec.partition("=")
-        sweep[key] = [json.loads(v) if v[:1].isdigit() or v[:1] in "-[{" else v for v in values.split(",")]
+    sweep = parse_sweep(args.sweep)
     root = Path(args.root)
     results, runs = root / "results" / suite.name, root / "runs" / suite.name
     if args.list:
@@ -163,7 +249,7 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _bench_list(suite, rows: list[dict]) -> int:
-    import statistics
+    from bridgepolicy.bench import CellCosts
 
     for r in rows:
         detail = ""
@@ -172,17 +258,24 @@ def _bench_list(suite, rows: list[dict]) -> int:
         elif r["state"] == "started":
             detail = f"newest checkpoint at step {r['step']}"
         print(f"{r['state']:8s} {r['cell']:45s} {detail}".rstrip())
-    done = [r for r in rows if r["state"] == "done"]
-    whole = [r["seconds"] for r in done if r["one_go"]]  # a resumed cell's seconds are only its last run's
-    left = len(rows) - len(done)
+    done = [r["record"] for r in rows if r["state"] == "done"]
+    cost, left = CellCosts.of(done), len(rows) - len(done)
     eta = ""
-    if whole and left:
-        per_cell = statistics.median(whole)
-        eta = f"; at the median cell time so far ({per_cell / 60:.1f} min), about {left * per_cell / 3600:.1f} h to go"
+    if cost.median_cell_seconds is not None and left:
+        eta = (f"; at the median cell time so far ({cost.median_cell_seconds / 60:.1f} min), about "
+               f"{cost.hours_for(left):.1f} h to go")
     print(f"suite {suite.name}: {len(done)} of {len(rows)} cells done{eta}")
     return 0
 
 
+def _bench_report_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--suite", default="cpu8")
+    p.add_argument("--root", default="benchmarks")
+    p.add_argument("--results", nargs="+", help="result folders to merge (default: ROOT/results/SUITE)")
+    p.add_argument("--out", help="report to write (default: docs/results.md; docs/learning-curve[-NAME].md for a curve suite)")
+
+
+@command("bench-report", "write docs/results.md from a suite's result files", _bench_report_arguments)
 def _bench_report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -196,6 +289,19 @@ def _bench_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("checkpoint", help="a run folder, a checkpoint folder or a policy folder")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8765)
+    p.add_argument("--warmup", type=int, default=3, help="inferences to run before accepting requests")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    p.add_argument("--max-message-mb", type=float, default=16.0, help="larger requests are answered with an error")
+    p.add_argument("--max-batch", type=int, default=64)
+    p.add_argument("--log-every", type=int, default=100, help="log latency percentiles every N requests")
+
+
+@command("serve", "serve a trained policy over WebSocket (msgpack) to a robot's control loop", _serve_arguments)
 def _serve(args: argparse.Namespace) -> int:
     import logging
 
@@ -225,6 +331,17 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cloud_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("frame", help=".npy depth (H, W) or organised cloud (H, W, 3+), .npz (depth/points, rgb), "
+                                  "or a 16-bit .png depth image")
+    p.add_argument("--calibration", required=True, help="YAML or JSON file: intrinsics, cam_to_base, crop box")
+    p.add_argument("--rgb", help="a colour image registered to the depth (.png or (H, W, 3) uint8 .npy)")
+    p.add_argument("--n-points", type=int, help="override the calibration file's n_points")
+    p.add_argument("--out", default="outputs/cloud.npy")
+    p.add_argument("--picture", help="also draw the cloud (PNG) with the crop box")
+
+
+@command("cloud", "turn a saved camera frame into the policy's point cloud (base frame)", _cloud_arguments)
 def _cloud(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
@@ -257,6 +374,24 @@ def _cloud(args: argparse.Namespace) -> int:
     return 0
 
 
+def _convert_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("format", choices=["dp3", "robomimic", "lerobot"])
+    p.add_argument("source", help="the DP3 .zarr folder, the robomimic .hdf5 file or the LeRobot dataset folder")
+    p.add_argument("--out", required=True, help="path of the zarr dataset to write")
+    p.add_argument("--n-points", type=int, help="farthest-point sample every cloud to this many points")
+    p.add_argument("--xyz-only", action="store_true", help="drop the clouds' colour channels")
+    p.add_argument("--crop-low", type=float, nargs=3, metavar=("X", "Y", "Z"), help="crop box, in the cloud's frame")
+    p.add_argument("--crop-high", type=float, nargs=3, metavar=("X", "Y", "Z"))
+    p.add_argument("--state-keys", nargs="+", help="robomimic: obs keys concatenated into the state "
+                                                    "(default robot0_eef_pos robot0_eef_quat robot0_gripper_qpos); "
+                                                    "lerobot: the state column (default observation.state)")
+    p.add_argument("--point-cloud-key", help="robomimic obs key / LeRobot column of the clouds")
+    p.add_argument("--filter-key", help="robomimic: convert only the demos of mask/FILTER_KEY (e.g. train)")
+    p.add_argument("--keep-images", action="store_true", help="dp3: also copy data/img and data/depth")
+    p.add_argument("--overwrite", action="store_true")
+
+
+@command("convert", "convert recorded demonstrations (DP3 zarr, robomimic HDF5, LeRobot) to a dataset", _convert_arguments)
 def _convert(args: argparse.Namespace) -> int:
     from bridgepolicy.data.convert import CloudOptions, convert
 
@@ -291,119 +426,10 @@ def _convert(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bridgepolicy", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    s = sub.add_parser("smoke", help="train a head briefly on synthetic two-mode data and check it")
-    s.add_argument("--head", default="bridge", choices=["bridge", "diffusion", "flow", "regression", "all"])
-    s.add_argument("--steps", type=int, default=300)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--out", default="outputs/smoke")
-    s.set_defaults(func=_smoke)
-    c = sub.add_parser("collect", help="record successful expert demonstrations of a MetaWorld task")
-    c.add_argument("--task", required=True, help="e.g. drawer-open (v3 and paper names are accepted)")
-    c.add_argument("--episodes", type=int, default=10)
-    c.add_argument("--out", required=True, help="path of the zarr dataset to write")
-    c.add_argument("--seed", type=int, default=0, help="first episode seed; later episodes use the next seeds")
-    c.add_argument("--max-attempts", type=int, default=None, help="give up after this many tries (3 x episodes)")
-    c.add_argument("--n-points", type=int, default=512)
-    c.add_argument("--camera", default="corner2")
-    c.add_argument("--save-image", action="store_true", help="also store the RGB frames (data/img)")
-    c.add_argument("--save-depth", action="store_true", help="also store the depth frames (data/depth)")
-    c.add_argument("--overwrite", action="store_true")
-    c.set_defaults(func=_collect)
-    v = sub.add_parser("show", help="picture a dataset or a live task: camera image beside the point cloud")
-    v.add_argument("path", nargs="?", help="a dataset written by collect")
-    v.add_argument("--task", help="render a live episode of this task's expert instead")
-    v.add_argument("--frames", type=int, default=3)
-    v.add_argument("--episode", type=int, default=0)
-    v.add_argument("--seed", type=int, default=0)
-    v.add_argument("--out", default="outputs/show.png")
-    v.set_defaults(func=_show)
-    t = sub.add_parser("train", help="train a policy head on a demonstration dataset")
-    t.add_argument("--dataset", required=True)
-    t.add_argument("--head", choices=["bridge", "diffusion", "flow", "regression"])
-    t.add_argument("--preset", default="cpu", help="cpu (default) or paper")
-    t.add_argument("--steps", type=int)
-    t.add_argument("--seed", type=int)
-    t.add_argument("--out")
-    t.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
-    t.add_argument("--no-eval", action="store_true", help="skip the final evaluation in the simulator")
-    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override any config value, e.g. --set lr=3e-4 --set policy.unet=simple --set eval.episodes=5")
-    t.set_defaults(func=_train)
-    e = sub.add_parser("eval", help="roll out a trained policy in MetaWorld and report its success rate")
-    e.add_argument("checkpoint", help="a run folder, a checkpoint folder or a policy folder")
-    e.add_argument("--task", help="default: the task of the run's dataset (or of --dataset)")
-    e.add_argument("--dataset", help="evaluate in the environment this dataset was collected in "
-                                     "(default: the dataset the run was trained on)")
-    e.add_argument("--episodes", type=int, default=20)
-    e.add_argument("--envs", type=int, default=10, help="environments stepped in lockstep")
-    e.add_argument("--seed", type=int, default=100_000)
-    e.add_argument("--gifs", type=int, default=0)
-    e.add_argument("--out", default="outputs/eval")
-    e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="environment config overrides")
-    e.set_defaults(func=_eval)
-    r = sub.add_parser("run", help="the main job: collect demos, train BridgePolicy, evaluate, write a report")
-    r.add_argument("--task")
-    r.add_argument("--head")
-    r.add_argument("--episodes", type=int)
-    r.add_argument("--preset")
-    r.add_argument("--seed", type=int)
-    r.add_argument("--out", default="outputs/run")
-    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="training config overrides")
-    r.set_defaults(func=_run)
-    b = sub.add_parser("bench", help="run the missing cells of a benchmark suite (resumable, shardable)")
-    b.add_argument("--suite", default="cpu8", help="a suite of bridgepolicy.bench.SUITES (default: cpu8)")
-    b.add_argument("--shard", help="I/N: take the cells whose index modulo N is I")
-    b.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2", help="cross the cells with config values")
-    b.add_argument("--limit", type=int, help="run at most this many cells now")
-    b.add_argument("--minutes", type=float, help="start no cell that would end (at the median cell time so far) "
-                   "more than this many minutes from now")
-    b.add_argument("--root", default="benchmarks", help="results/SUITE, data/ and runs/SUITE live here")
-    b.add_argument("--list", action="store_true", help="print where each cell stands (done, started, todo); run nothing")
-    b.set_defaults(func=_bench)
-    br = sub.add_parser("bench-report", help="write docs/results.md from a suite's result files")
-    br.add_argument("--suite", default="cpu8")
-    br.add_argument("--root", default="benchmarks")
-    br.add_argument("--results", nargs="+", help="result folders to merge (default: ROOT/results/SUITE)")
-    br.add_argument("--out", help="report to write (default: docs/results.md; docs/learning-curve[-NAME].md for a curve suite)")
-    br.set_defaults(func=_bench_report)
-    cv = sub.add_parser("convert", help="convert recorded demonstrations (DP3 zarr, robomimic HDF5, LeRobot) to a dataset")
-    cv.add_argument("format", choices=["dp3", "robomimic", "lerobot"])
-    cv.add_argument("source", help="the DP3 .zarr folder, the robomimic .hdf5 file or the LeRobot dataset folder")
-    cv.add_argument("--out", required=True, help="path of the zarr dataset to write")
-    cv.add_argument("--n-points", type=int, help="farthest-point sample every cloud to this many points")
-    cv.add_argument("--xyz-only", action="store_true", help="drop the clouds' colour channels")
-    cv.add_argument("--crop-low", type=float, nargs=3, metavar=("X", "Y", "Z"), help="crop box, in the cloud's frame")
-    cv.add_argument("--crop-high", type=float, nargs=3, metavar=("X", "Y", "Z"))
-    cv.add_argument("--state-keys", nargs="+", help="robomimic: obs keys concatenated into the state "
-                                                    "(default robot0_eef_pos robot0_eef_quat robot0_gripper_qpos); "
-                                                    "lerobot: the state column (default observation.state)")
-    cv.add_argument("--point-cloud-key", help="robomimic obs key / LeRobot column of the clouds")
-    cv.add_argument("--filter-key", help="robomimic: convert only the demos of mask/FILTER_KEY (e.g. train)")
-    cv.add_argument("--keep-images", action="store_true", help="dp3: also copy data/img and data/depth")
-    cv.add_argument("--overwrite", action="store_true")
-    cv.set_defaults(func=_convert)
-    sv = sub.add_parser("serve", help="serve a trained policy over WebSocket (msgpack) to a robot's control loop")
-    sv.add_argument("checkpoint", help="a run folder, a checkpoint folder or a policy folder")
-    sv.add_argument("--host", default="127.0.0.1")
-    sv.add_argument("--port", type=int, default=8765)
-    sv.add_argument("--warmup", type=int, default=3, help="inferences to run before accepting requests")
-    sv.add_argument("--device", default="cpu")
-    sv.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
-    sv.add_argument("--max-message-mb", type=float, default=16.0, help="larger requests are answered with an error")
-    sv.add_argument("--max-batch", type=int, default=64)
-    sv.add_argument("--log-every", type=int, default=100, help="log latency percentiles every N requests")
-    sv.set_defaults(func=_serve)
-    cl = sub.add_parser("cloud", help="turn a saved camera frame into the policy's point cloud (base frame)")
-    cl.add_argument("frame", help=".npy depth (H, W) or organised cloud (H, W, 3+), .npz (depth/points, rgb), "
-                                  "or a 16-bit .png depth image")
-    cl.add_argument("--calibration", required=True, help="YAML or JSON file: intrinsics, cam_to_base, crop box")
-    cl.add_argument("--rgb", help="a colour image registered to the depth (.png or (H, W, 3) uint8 .npy)")
-    cl.add_argument("--n-points", type=int, help="override the calibration file's n_points")
-    cl.add_argument("--out", default="outputs/cloud.npy")
-    cl.add_argument("--picture", help="also draw the cloud (PNG) with the crop box")
-    cl.set_defaults(func=_cloud)
-    i = sub.add_parser("info", help="print the parameter count of every head and U-Net preset")
-    i.set_defaults(func=_info)
+    for name, (help_text, arguments, handler) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text)
+        arguments(p)
+        p.set_defaults(func=handler)
     return parser
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import typing
 from typing import Any, TypeVar
 
@@ -64,3 +65,34 @@ def set_dotted(d: dict, key: str, value: Any) -> None:
     for p in parents:
         d = d.setdefault(p, {})
     d[leaf] = value
+
+
+def parse_value(raw: str) -> Any:
+    """A value typed on the command line: JSON where it parses (numbers, true, null, lists, objects),
+    the text itself otherwise (``cuda``, ``simple``)."""
+    try:
+        return json.loads(raw)
+    except json.JSONDecodeError:
+        return raw
+
+
+def parse_assignments(pairs: list[str], flag: str = "--set") -> dict[str, Any]:
+    """``KEY=VALUE`` pairs (dotted keys for nested configs) -> a nested dict of parsed values."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{flag} expects KEY=VALUE, got {pair!r}")
+        set_dotted(out, key, parse_value(raw))
+    return out
+
+
+def parse_sweep(specs: list[str]) -> dict[str, list[Any]]:
+    """``KEY=V1,V2,...`` specs (``--sweep``) -> {key: [values]}, each value parsed as ``parse_value`` does."""
+    out: dict[str, list[Any]] = {}
+    for spec in specs:
+        key, sep, raw = spec.partition("=")
+        if not sep or not key or not raw:
+            raise ValueError(f"--sweep expects KEY=V1,V2,..., got {spec!r}")
+        out[key] = [parse_value(v) for v in raw.split(",")]
+    return out

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from bridgepolicy.envs.metaworld import ACTION_DIM, STATE_DIM, MetaWorldConfig, MetaWorldPointCloudEnv
+from bridgepolicy.keys import POINT_CLOUD, STATE
 from bridgepolicy.policies import Policy
 
 
@@ -92,8 +93,8 @@ def evaluate(
                     if k < gifs and not done[j]:
                         frames.setdefault(k, []).append(active[j].render_rgb())
                 batch = {
-                    "observation.state": torch.from_numpy(np.stack([o["agent_pos"] for o in obs])),
-                    "observation.point_cloud": torch.from_numpy(np.stack([o["point_cloud"] for o in obs])),
+                    STATE: torch.from_numpy(np.stack([o["agent_pos"] for o in obs])),
+                    POINT_CLOUD: torch.from_numpy(np.stack([o["point_cloud"] for o in obs])),
                 }
                 actions = policy.select_action(batch, generator=gen).cpu().numpy()
                 for j, env in enumerate(active):

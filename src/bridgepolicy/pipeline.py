@@ -46,7 +46,7 @@ def run(config: RunConfig) -> dict[str, Any]:
                        **overrides)
     result = train(train_cfg, resume=True)
     total = time.perf_counter() - t0
-    summary = json.loads((out / "train" / "summary.json").read_text())
+    summary = dict(result.summary)
     summary.update({"task": config.task, "collect_seconds": round(t_collect, 1), "total_seconds": round(total, 1),
                     "run_config": to_dict(config)})
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -56,27 +56,22 @@ def run(config: RunConfig) -> dict[str, Any]:
 
 
 def _plot_curve(metrics: Path, png: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
+    from bridgepolicy.viz import figure
+
     rows = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
-    rows = [r for r in rows if "loss" in r]
-    keys = [k for k in ("loss", "loss_db", "loss_align") if any(k in r for r in rows)]
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for k in keys:
-        pts = np.array([(r["step"], r[k]) for r in rows if k in r])
-        ax.plot(pts[:, 0], pts[:, 1], marker="o" if len(pts) < 5 else None, label=k)
-    ax.set_xlabel("gradient step")
-    ax.set_ylabel("training loss")
-    ax.set_yscale("log")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(png, dpi=100)
-    plt.close(fig)
+    rows = [r for r in rows if "loss" in r or "val/loss" in r]
+    keys = [k for k in ("loss", "loss_db", "loss_align", "val/loss") if any(k in r for r in rows)]
+    with figure(png, (7, 4)) as (fig, ax):
+        for k in keys:
+            pts = np.array([(r["step"], r[k]) for r in rows if k in r])
+            ax.plot(pts[:, 0], pts[:, 1], marker="o" if len(pts) < 5 else None, label=k)
+        ax.set_xlabel("gradient step")
+        ax.set_ylabel("training loss")
+        ax.set_yscale("log")
+        ax.legend()
+        ax.grid(alpha=0.3)
 
 
 def _write_report(out: Path, s: dict[str, Any], final_eval: dict[str, Any] | None) -> None:

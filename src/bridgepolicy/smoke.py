@@ -6,15 +6,18 @@ modes, saves the policy, loads it back and checks that the reloaded copy predict
 
 from __future__ import annotations
 
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from bridgepolicy.data.dataset import InMemoryWindows
 from bridgepolicy.data.synthetic import TwoModeProblem
-from bridgepolicy.policies import Policy, load_policy, make_policy
-from bridgepolicy.training import fit
+from bridgepolicy.keys import STATE
+from bridgepolicy.policies import Policy, load_policy
+from bridgepolicy.train import EvalSettings, TrainConfig, train
 
 
 def tiny_overrides(problem: TwoModeProblem, head: str) -> dict[str, Any]:
@@ -33,6 +36,16 @@ def tiny_overrides(problem: TwoModeProblem, head: str) -> dict[str, Any]:
     return o
 
 
+def two_mode_config(head: str, problem: TwoModeProblem, steps: int, seed: int, out: str | Path,
+                    lr: float = 1e-3, batch_size: int = 256, **overrides: Any) -> TrainConfig:
+    """The training config of a smoke run: the product's loop (AdamW, cosine warmup, EMA) at a tiny size."""
+    return TrainConfig(
+        head=head, policy={**tiny_overrides(problem, head), **overrides}, steps=steps, batch_size=batch_size,
+        lr=lr, warmup_steps=min(50, steps // 10), seed=seed, out=str(out), checkpoint_every=steps, threads=0,
+        progress=False, eval=EvalSettings(final=False),
+    )
+
+
 def train_two_modes(
     head: str,
     steps: int = 300,
@@ -40,15 +53,18 @@ def train_two_modes(
     lr: float = 1e-3,
     batch_size: int = 256,
     problem: TwoModeProblem | None = None,
+    out: str | Path | None = None,
     **overrides: Any,
 ) -> tuple[Policy, list[dict[str, float]]]:
+    """Train ``head`` on fresh samples of the two-mode problem (up to 65,536, then they repeat) with
+    ``bridgepolicy.train.train``; returns the EMA policy and the per-step metrics."""
     problem = problem or TwoModeProblem()
-    torch.manual_seed(seed)
-    policy = make_policy(head, **{**tiny_overrides(problem, head), **overrides})
-    gen = torch.Generator().manual_seed(seed)
-    policy.fit_normalizer(problem.batch(4096, gen))
-    history = fit(policy, lambda: problem.batch(batch_size, gen), steps, lr=lr, warmup_steps=50)
-    return policy, history
+    n = min(steps * batch_size, 65_536)
+    windows = InMemoryWindows(problem.batch(n, torch.Generator().manual_seed(seed)), attrs={"source": "two-mode"})
+    with tempfile.TemporaryDirectory() as tmp:
+        config = two_mode_config(head, problem, steps, seed, out or tmp, lr, batch_size, **overrides)
+        result = train(config, data=windows)
+    return result.policy, result.history
 
 
 def mode_coverage(
@@ -59,19 +75,18 @@ def mode_coverage(
     obs = problem.observations(n_obs, torch.Generator().manual_seed(seed))
     obs = {k: v.repeat_interleave(per_obs, 0) for k, v in obs.items()}
     chunks = policy.predict_action_chunk(obs, torch.Generator().manual_seed(seed + 1))
-    return problem.mode_statistics(chunks, obs["observation.state"])
+    return problem.mode_statistics(chunks, obs[STATE])
 
 
 def run_smoke(head: str = "bridge", steps: int = 300, out: str | Path = "outputs/smoke", seed: int = 0) -> dict:
     torch.set_num_threads(min(torch.get_num_threads(), 2))
     problem = TwoModeProblem()
     t0 = time.perf_counter()
-    policy, history = train_two_modes(head, steps, seed, problem=problem)
+    out = Path(out) / head
+    policy, history = train_two_modes(head, steps, seed, problem=problem, out=out)
     train_s = time.perf_counter() - t0
     stats = mode_coverage(policy, problem)
-    out = Path(out) / head
-    policy.save_pretrained(out)
-    reloaded = load_policy(out)
+    reloaded = load_policy(out / "policy")
     obs = problem.observations(8, torch.Generator().manual_seed(7))
     same = torch.equal(
         policy.predict_action_chunk(obs, torch.Generator().manual_seed(3)),
@@ -83,6 +98,6 @@ def run_smoke(head: str = "bridge", steps: int = 300, out: str | Path = "outputs
         "train_seconds": round(train_s, 1),
         "final_loss": round(history[-1]["loss"], 4),
         **{k: round(v, 3) for k, v in stats.items()},
-        "checkpoint": str(out),
+        "checkpoint": str(out / "policy"),
         "reload_identical": same,
     }

@@ -30,7 +30,9 @@ import torch
 import torch.distributed as dist
 
 from bridgepolicy.configs import from_dict, to_dict
-from bridgepolicy.data.dataset import WindowDataset, load_dataset, split_episodes
+from bridgepolicy.data.dataset import (
+    Demonstrations, WindowDataset, WindowSource, data_shapes, load_dataset, split_episodes,
+)
 from bridgepolicy.policies import Policy, make_policy
 from bridgepolicy.policies.base import load_policy
 
@@ -62,7 +64,8 @@ class TrainConfig:
     ema: bool = True
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
-    val_ratio: float = 0.0
+    val_ratio: float = 0.0  # episodes held out; their loss is logged as val/loss at every checkpoint
+    grad_clip: float = 0.0  # clip the global gradient norm to this (0: off); logged as grad_norm
     seed: int = 0
     out: str = "outputs/train"
     log_every: int = 10
@@ -114,6 +117,7 @@ class TrainResult:
     history: list[dict[str, float]]
     evaluations: list[dict[str, Any]]
     final_eval: dict[str, Any] | None
+    summary: dict[str, Any]  # what summary.json holds (empty on ranks other than 0)
 
 
 # -- distributed --------------------------------------------------------------------------------------
@@ -174,26 +178,45 @@ def _prune(ckpt_dir: Path, keep: int) -> None:
 
 
 # -- the loop -----------------------------------------------------------------------------------------
-def build_policy(config: TrainConfig, demos) -> Policy:
-    """The head's policy with the data's shapes; a shape the config fixes must match the data."""
-    data = demos.data
-    shapes = dict(
-        state_dim=data["state"].shape[1], action_dim=data["action"].shape[1], n_points=data["point_cloud"].shape[1]
-    )
+def build_policy(config: TrainConfig, shapes: dict[str, int]) -> Policy:
+    """The head's policy with the data's shapes; a shape the config fixes must match the data (the cloud
+    may hold more points than the policy's n_points, never fewer without saying so)."""
     overrides = dict(config.policy)
     for key, value in shapes.items():
         if key in overrides and key != "n_points" and overrides[key] != value:
-            raise ValueError(f"config sets {key}={overrides[key]} but the dataset {config.dataset} has {key}={value}")
+            raise ValueError(f"config sets {key}={overrides[key]} but the data ({config.dataset or 'in memory'}) "
+                             f"has {key}={value}")
     overrides.setdefault("n_points", shapes["n_points"])
     overrides.update({k: v for k, v in shapes.items() if k != "n_points"})
     return make_policy(config.head, **overrides)
 
 
-def train(config: TrainConfig, resume: bool = False) -> TrainResult:
+def _windows(config: TrainConfig, data: Demonstrations | WindowSource, policy: Policy
+             ) -> tuple[WindowSource, WindowSource | None]:
+    """(training windows, held-out windows or None), cut as the policy's config says."""
+    if not isinstance(data, Demonstrations):
+        if config.val_ratio:
+            raise ValueError("val_ratio needs episodes to hold out: pass a Demonstrations dataset")
+        windows = policy.config.windows
+        have = {k: getattr(data, k, None) for k in ("horizon", "n_obs_steps")}
+        if any(have[k] is not None and have[k] != windows[k] for k in have):
+            raise ValueError(f"the in-memory windows have {have}, the {config.head} policy reads {windows}")
+        return data, None
+    train_eps, val_eps = split_episodes(data.n_episodes, config.val_ratio, config.seed)
+    val = WindowDataset(data, episodes=val_eps, **policy.config.windows) if len(val_eps) else None
+    return WindowDataset(data, episodes=train_eps, **policy.config.windows), val
+
+
+def train(config: TrainConfig, resume: bool = False, data: Demonstrations | WindowSource | None = None
+          ) -> TrainResult:
+    """Train ``config.head`` on ``config.dataset`` (or on ``data`` in memory: a ``Demonstrations`` or any
+    window source with ``len``, ``batch(indices)`` and ``normalizer_stats()``); returns the EMA policy."""
     from tqdm import tqdm
 
     if config.precision not in ("fp32", "bf16"):
         raise ValueError(f"precision must be 'fp32' or 'bf16', got {config.precision!r}")
+    if config.grad_clip < 0:
+        raise ValueError(f"grad_clip must be 0 (off) or a positive gradient norm, got {config.grad_clip}")
     rank, world = _dist_setup()
     if config.batch_size % world:
         raise ValueError(f"batch_size {config.batch_size} must be divisible by the number of processes {world}")
@@ -205,18 +228,18 @@ def train(config: TrainConfig, resume: bool = False) -> TrainResult:
     out = Path(config.out)
     ckpt_dir = out / "checkpoints"
 
-    demos = load_dataset(config.dataset)
-    simulated = "env" in demos.attrs or "task" in demos.attrs or "task" in config.eval.env
+    demos = load_dataset(config.dataset) if data is None else data
+    attrs = getattr(demos, "attrs", {})
+    simulated = "env" in attrs or "task" in attrs or "task" in config.eval.env
     if not simulated and (config.eval.final or config.eval.every_steps or config.eval.every_epochs):
         if rank == 0:
-            print(f"train: {config.dataset} records no simulator task (recorded on a robot?): no evaluations; "
-                  "set eval.env.task to evaluate in MetaWorld", flush=True)
+            print(f"train: {config.dataset or 'the data'} records no simulator task (recorded on a robot?): no "
+                  "evaluations; set eval.env.task to evaluate in MetaWorld", flush=True)
         config = dataclasses.replace(
             config, eval=dataclasses.replace(config.eval, final=False, every_steps=0, every_epochs=0))
-    train_eps, _ = split_episodes(demos.n_episodes, config.val_ratio, config.seed)
-    dataset = WindowDataset(demos, episodes=train_eps, **_window_args(config))
     torch.manual_seed(config.seed)  # identical initial weights on every rank
-    policy = build_policy(config, demos)
+    policy = build_policy(config, data_shapes(demos))
+    dataset, val_dataset = _windows(config, demos, policy)
     policy.fit_normalizer(dataset.normalizer_stats())
     policy.to(device)
     if len(dataset) < config.batch_size:
@@ -261,6 +284,8 @@ def train(config: TrainConfig, resume: bool = False) -> TrainResult:
             loss, metrics = model(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        if config.grad_clip:
+            metrics["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), config.grad_clip))
         opt.step()
         sched.step()
         if config.ema:
@@ -275,13 +300,15 @@ def train(config: TrainConfig, resume: bool = False) -> TrainResult:
         periodic = eval_every and step % eval_every == 0 and step < total
         if periodic and rank == 0:
             t_eval = time.perf_counter()
-            ev = _evaluate(config, demos, _ema_policy(policy, ema, config), out / "evals" / f"step_{step:07d}", gifs=0)
+            ev = _evaluate(config, attrs, _ema_policy(policy, ema, config), out / "evals" / f"step_{step:07d}", gifs=0)
             evaluations.append({"step": step, "success_rate": ev["success_rate"]})
             writer.log({"step": step, "eval/success_rate": ev["success_rate"]})
             policy.train()
             eval_seconds += time.perf_counter() - t_eval
         if step % config.checkpoint_every == 0 or step == total:
             if rank == 0:
+                if val_dataset is not None:
+                    writer.log({"step": step, "val/loss": validation_loss(policy, val_dataset, config, device)})
                 state = {
                     "step": step, "model": policy.state_dict(), "optimizer": opt.state_dict(),
                     "scheduler": sched.state_dict(), "ema": ema.state_dict(), "history": history,
@@ -296,16 +323,35 @@ def train(config: TrainConfig, resume: bool = False) -> TrainResult:
     final_policy = _ema_policy(policy, ema, config).eval()
     if world > 1:
         _check_replicas_agree(final_policy)
-    final_eval = None
+    final_eval, summary = None, {}
     if rank == 0:
         final_policy.save_pretrained(out / "policy")
         (out / "policy" / "train_config.json").write_text(json.dumps(to_dict(config), indent=2))
         if config.eval.final:
-            final_eval = _evaluate(config, demos, final_policy, out / "eval", gifs=config.eval.gifs)
+            final_eval = _evaluate(config, attrs, final_policy, out / "eval", gifs=config.eval.gifs)
         summary = _summary(config, step, step - start_step, seconds, history, evaluations, final_eval, world)
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
     writer.close()
-    return TrainResult(out, final_policy, step, seconds, history, evaluations, final_eval)
+    return TrainResult(out, final_policy, step, seconds, history, evaluations, final_eval, summary)
+
+
+@torch.no_grad()
+def validation_loss(policy: Policy, windows: WindowSource, config: TrainConfig, device: torch.device,
+                    max_batches: int = 8) -> float:
+    """The training loss of the online policy on held-out windows (up to ``max_batches`` batches in a fixed
+    order, with fixed noise), so that successive values compare like with like."""
+    was_training = policy.training
+    policy.eval()
+    order = np.random.default_rng([config.seed, 7]).permutation(len(windows))
+    size = min(config.batch_size, len(windows))
+    losses = []
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(config.seed)
+        for b in range(min(max_batches, len(windows) // size)):
+            batch = {k: v.to(device) for k, v in windows.batch(order[b * size : (b + 1) * size]).items()}
+            losses.append(float(policy(batch)[0]))
+    policy.train(was_training)
+    return float(np.mean(losses))
 
 
 # Settings a resumed run may change: they do not alter what is trained.
@@ -329,13 +375,6 @@ def _check_same_run(out: Path, config: TrainConfig) -> None:
         diff = ", ".join(f"{k}: {before[k]!r} -> {now.get(k)!r}" for k in changed)
         raise ValueError(f"{out} was trained with another config ({diff}); resume with the same config, "
                          "or train into another folder")
-
-
-def _window_args(config: TrainConfig) -> dict[str, int]:
-    from bridgepolicy.policies import POLICIES
-
-    defaults = {f.name: f.default for f in dataclasses.fields(POLICIES[config.head].config_class)}
-    return {k: config.policy.get(k, defaults[k]) for k in ("horizon", "n_obs_steps", "n_action_steps")}
 
 
 def _check_replicas_agree(policy: Policy) -> None:
@@ -372,10 +411,10 @@ def _restore(ckpt: Path, policy, opt, sched, ema) -> tuple[int, list, list]:
     return int(state["step"]), list(state["history"]), list(state["evaluations"])
 
 
-def _evaluate(config: TrainConfig, demos, policy: Policy, out: Path, gifs: int) -> dict[str, Any]:
+def _evaluate(config: TrainConfig, attrs: dict[str, Any], policy: Policy, out: Path, gifs: int) -> dict[str, Any]:
     from bridgepolicy.evaluate import env_config_for, evaluate
 
-    env_cfg = env_config_for(demos.attrs, config.eval.env)
+    env_cfg = env_config_for(attrs, config.eval.env)
     result = evaluate(
         policy, env_cfg, episodes=config.eval.episodes, n_envs=config.eval.n_envs, seed=config.eval.seed,
         gifs=gifs, out=out, progress=config.progress,

@@ -3,7 +3,8 @@
 The forward bridge is the optimally controlled GOU process of paper Eq. 2, from a_0 (the action chunk)
 to a_T (the observation embedding z_obs). Its marginal is Gaussian with closed-form coefficients
 (``marginal_coeffs``); the reverse process is sampled with the UniDB++ data-prediction update of paper
-Eq. 5 (``update_coeffs``, ``step``, ``sample``).
+Eq. 5 (``update_coeffs``, ``step``, ``sample``; the notation table of ``update_coeffs`` maps each name to the
+paper's symbol).
 
 Conventions (fixed in the project's design notes, since the paper leaves them implicit):
 
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable, Sequence
 
 import torch
 
@@ -112,51 +113,65 @@ class UniDBSchedule:
         return m.to(t.device), s.to(t.device)
 
     def update_coeffs(self, s: int, t: int) -> tuple[float, float, float, float]:
-        """Coefficients of the UniDB++ data-prediction update from step s to t < s (paper Eq. 5).
+        """Coefficients of the UniDB++ data-prediction update from step s to t < s (paper Eq. 5, LaTeX label
+        ``unidb_plus_updating_rule``). Returns (c_s, c_x0, c_T, delta) such that
 
-        Returns (c_s, c_x0, c_T, delta) such that
-        a_t = c_s a_s + c_x0 a_theta(a_s, a_T, s) + c_T a_T + delta * noise.
+            a_t = c_s a_s + c_x0 a_theta(a_s, a_T, s) + c_T a_T + delta * noise.
+
+        Notation (our name: paper symbol: formula), with tb_u = theta_bar_u and tb_{u:T} = tb_T - tb_u:
+
+            rho(u)          rho_u             e^{tb_u} (1 - e^{-2 tb_u})
+            kappa(u)        kappa_u           e^{tb_{u:T}} (1 - e^{-2 tb_{u:T}})
+            kappa_gamma(u)  kappa_{u,gamma}   e^{tb_{u:T}} ((gamma lam^2)^-1 + 1 - e^{-2 tb_{u:T}})
+            c_1             c_1               (gamma lam^2)^-1 e^{2 tb_T}
+            c_2             c_2               e^{2 tb_T} - 1
+            D_, E_, F_      D, E, F           2 c_1 c_2 / (c_1 + c_2)^3, c_2^2 / (c_1 + c_2)^2, c_1^2 / (c_1 + c_2)^2
+            c_s             coef. of a_s      kappa_{t,gamma} kappa_s rho_t / (kappa_{s,gamma} kappa_t rho_s)
+            c_x0            coef. of a_theta  kappa_{t,gamma} / kappa_{0,gamma} - kappa_{t,gamma} rho_t kappa_s / (kappa_{0,gamma} kappa_t rho_s)
+            c_T             coef. of a_T      1 - c_s - c_x0
+            delta           delta^d_{s:t}     sqrt(lam^2 kappa_{t,gamma}^2 rho_t^2 / kappa_t^2 * [bracket]), the
+                                              bracket E (e^{2 tb_s} - e^{2 tb_t}) / ((e^{2 tb_t} - 1)(e^{2 tb_s} - 1))
+                                              + D log(kappa_{s,gamma} rho_t / (kappa_{t,gamma} rho_s))
+                                              - F (e^{-tb_T - tb_t} / kappa_{t,gamma} - e^{-tb_T - tb_s} / kappa_{s,gamma})
         """
         if not (0 <= t < s <= self.T):
             raise ValueError(f"update_coeffs: need 0 <= t < s <= T={self.T}, got s={s}, t={t}")
         tb = self.theta_bar.tolist()
-        tbT = tb[-1]
+        tb_T = tb[-1]
         lam2, gamma = self.lam**2, self.gamma
 
-        def rho(u: int) -> float:  # e^{tb_u} (1 - e^{-2 tb_u})
+        def rho(u: int) -> float:
             return math.exp(tb[u]) * -math.expm1(-2 * tb[u])
 
-        def kappa(u: int) -> float:  # e^{tb_{u:T}} (1 - e^{-2 tb_{u:T}})
-            return math.exp(tbT - tb[u]) * -math.expm1(-2 * (tbT - tb[u]))
+        def kappa(u: int) -> float:
+            return math.exp(tb_T - tb[u]) * -math.expm1(-2 * (tb_T - tb[u]))
 
-        def kappa_g(u: int) -> float:  # e^{tb_{u:T}} ((gamma lam^2)^-1 + 1 - e^{-2 tb_{u:T}})
-            return math.exp(tbT - tb[u]) * (1 / (gamma * lam2) - math.expm1(-2 * (tbT - tb[u])))
+        def kappa_gamma(u: int) -> float:
+            return math.exp(tb_T - tb[u]) * (1 / (gamma * lam2) - math.expm1(-2 * (tb_T - tb[u])))
 
-        kg_t, kg_s, kg_0 = kappa_g(t), kappa_g(s), kappa_g(0)
-        k_t, k_s = kappa(t), kappa(s)
-        r_t, r_s = rho(t), rho(s)
-        c_s = kg_t * k_s * r_t / (kg_s * k_t * r_s)
-        c_x0 = kg_t / kg_0 - kg_t * r_t * k_s / (kg_0 * k_t * r_s)
+        c_s = kappa_gamma(t) * kappa(s) * rho(t) / (kappa_gamma(s) * kappa(t) * rho(s))
+        c_x0 = kappa_gamma(t) / kappa_gamma(0) - kappa_gamma(t) * rho(t) * kappa(s) / (kappa_gamma(0) * kappa(t) * rho(s))
         c_T = 1.0 - c_s - c_x0
         if t == 0:
-            # rho_0 = 0 and e^{2 tb_0} - 1 = 0: the noise term of Eq. 5 is 0 * inf; the last step is
-            # deterministic (paper Algorithm 2).
+            # rho_0 = 0 and e^{2 tb_0} - 1 = 0: the noise term is 0 * inf; the last step is deterministic
+            # (paper Algorithm 2).
             return c_s, c_x0, c_T, 0.0
-        c1 = math.exp(2 * tbT) / (gamma * lam2)
-        c2 = math.expm1(2 * tbT)
-        D = 2 * c1 * c2 / (c1 + c2) ** 3
-        E = c2**2 / (c1 + c2) ** 2
-        F = c1**2 / (c1 + c2) ** 2
+        c_1 = math.exp(2 * tb_T) / (gamma * lam2)
+        c_2 = math.expm1(2 * tb_T)
+        D_ = 2 * c_1 * c_2 / (c_1 + c_2) ** 3
+        E_ = c_2**2 / (c_1 + c_2) ** 2
+        F_ = c_1**2 / (c_1 + c_2) ** 2
         bracket = (
-            E * (math.exp(2 * tb[s]) - math.exp(2 * tb[t])) / (math.expm1(2 * tb[t]) * math.expm1(2 * tb[s]))
-            + D * math.log(kg_s * r_t / (kg_t * r_s))
-            - F * (math.exp(-tbT - tb[t]) / kg_t - math.exp(-tbT - tb[s]) / kg_s)
+            E_ * (math.exp(2 * tb[s]) - math.exp(2 * tb[t])) / (math.expm1(2 * tb[t]) * math.expm1(2 * tb[s]))
+            + D_ * math.log(kappa_gamma(s) * rho(t) / (kappa_gamma(t) * rho(s)))
+            - F_ * (math.exp(-tb_T - tb[t]) / kappa_gamma(t) - math.exp(-tb_T - tb[s]) / kappa_gamma(s))
         )
-        delta_sq = lam2 * kg_t**2 * r_t**2 / k_t**2 * bracket
+        delta_sq = lam2 * kappa_gamma(t) ** 2 * rho(t) ** 2 / kappa(t) ** 2 * bracket
         return c_s, c_x0, c_T, math.sqrt(max(delta_sq, 0.0))
 
     def timesteps(self, nfe: int) -> list[int]:
-        """The nfe + 1 integer steps T = t_0 > t_1 > ... > t_nfe = 0 of an nfe-step sampler."""
+        """The time grid of an nfe-step sampler: nfe + 1 integer steps T = t_0 > t_1 > ... > t_nfe = 0,
+        evenly spaced (10 NFE: 100, 90, ..., 10, 0)."""
         if not (1 <= nfe <= self.T):
             raise ValueError(f"nfe must lie in [1, T={self.T}], got {nfe}")
         steps = torch.linspace(self.T, 0, nfe + 1, dtype=torch.float64).round().long().tolist()
@@ -215,22 +230,29 @@ def step(
 def sample(
     x0_fn: Callable[[Tensor, Tensor], Tensor],
     aT: Tensor,
-    nfe: int = 10,
+    steps: Sequence[int],
     generator: torch.Generator | None = None,
     schedule: UniDBSchedule = DEFAULT_SCHEDULE,
+    callback: Callable[[dict[str, Any]], None] | None = None,
 ) -> Tensor:
-    """UniDB++ sampler (paper Algorithm 2): start at a_T and take nfe data-prediction updates to t = 0.
+    """UniDB++ sampler (paper Algorithm 2): start at a_T and follow the time grid ``steps`` down to 0.
 
     x0_fn(a_t, t) -> a0_hat, with t an integer tensor of shape (B,) holding the current step.
-    aT: (B, ...). The last update adds no noise; ``generator`` seeds the noise of the others.
+    aT: (B, ...). steps: integers decreasing from T to 0 (``schedule.timesteps(nfe)`` gives the paper's
+    evenly spaced grid). The last update adds no noise; ``generator`` seeds the noise of the others.
+    ``callback``, if given, is called after each update with {"i", "s", "t", "a_t", "x0"}.
     """
-    steps = schedule.timesteps(nfe)
+    steps = [int(u) for u in steps]
+    if len(steps) < 2 or steps[0] != schedule.T or steps[-1] != 0 or any(a <= b for a, b in zip(steps, steps[1:])):
+        raise ValueError(f"steps must decrease strictly from T={schedule.T} to 0, got {steps}")
     a = aT.clone()  # s_T = 0: the bridge marginal at T is the point a_T
     B = aT.shape[0]
-    for s, t in zip(steps[:-1], steps[1:]):
+    for i, (s, t) in enumerate(zip(steps[:-1], steps[1:])):
         x0 = x0_fn(a, torch.full((B,), s, dtype=torch.long, device=aT.device))
         noise = None
         if t > 0:
             noise = torch.randn(aT.shape, generator=generator, dtype=aT.dtype, device=aT.device)
         a = step(a, x0, aT, s, t, noise, schedule)
+        if callback is not None:
+            callback({"i": i, "s": s, "t": t, "a_t": a, "x0": x0})
     return a

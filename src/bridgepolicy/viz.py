@@ -7,8 +7,10 @@ drawn in grey under the kept points and the crop box is outlined, so the crop ca
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -21,6 +23,26 @@ class Frame:
     image: np.ndarray | None = None  # (H, W, 3) uint8
     full_cloud: np.ndarray | None = None  # (M, 3), before cropping
     crop: tuple[np.ndarray, np.ndarray] | None = None
+
+
+@contextlib.contextmanager
+def figure(png: str | Path, figsize: tuple[float, float], dpi: int = 100) -> Iterator[tuple]:
+    """A headless matplotlib figure with one axes: ``with figure(png, (7, 4)) as (fig, ax): ...`` draws,
+    then lays it out, writes ``png`` (making its folder) and closes the figure."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=figsize)
+    try:
+        yield fig, ax
+        fig.tight_layout()
+        png = Path(png)
+        png.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(png, dpi=dpi)
+    finally:
+        plt.close(fig)
 
 
 def gripper_from_state(state: np.ndarray) -> np.ndarray:

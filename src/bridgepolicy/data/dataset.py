@@ -19,10 +19,12 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Protocol
 
 import numpy as np
 import torch
+
+from bridgepolicy.keys import ACTION, POINT_CLOUD, STATE
 
 REQUIRED = ("point_cloud", "state", "action")
 OPTIONAL = ("img", "depth")
@@ -232,9 +234,9 @@ class WindowDataset(torch.utils.data.Dataset):
         obs = f[:, : self.n_obs_steps]
         d = self.demos.data
         return {
-            "observation.state": torch.from_numpy(d["state"][obs].astype(np.float32, copy=False)),
-            "observation.point_cloud": torch.from_numpy(d["point_cloud"][obs].astype(np.float32, copy=False)),
-            "action": torch.from_numpy(d["action"][f].astype(np.float32, copy=False)),
+            STATE: torch.from_numpy(d["state"][obs].astype(np.float32, copy=False)),
+            POINT_CLOUD: torch.from_numpy(d["point_cloud"][obs].astype(np.float32, copy=False)),
+            ACTION: torch.from_numpy(d["action"][f].astype(np.float32, copy=False)),
         }
 
     def normalizer_stats(self) -> dict[str, np.ndarray]:
@@ -242,8 +244,58 @@ class WindowDataset(torch.utils.data.Dataset):
         rows = np.concatenate([np.arange(*self.demos.episode_slice(int(e)).indices(self.demos.n_steps)) for e in self.episodes])
         pc = self.demos.data["point_cloud"][rows]
         return {
-            "action": self.demos.data["action"][rows],
-            "observation.state": self.demos.data["state"][rows],
+            ACTION: self.demos.data["action"][rows],
+            STATE: self.demos.data["state"][rows],
             # min and max per channel over every point are all the normaliser needs
-            "observation.point_cloud": np.stack([pc.min(axis=(0, 1)), pc.max(axis=(0, 1))]),
+            POINT_CLOUD: np.stack([pc.min(axis=(0, 1)), pc.max(axis=(0, 1))]),
         }
+
+
+class WindowSource(Protocol):
+    """What the training loop reads: ``WindowDataset`` and ``InMemoryWindows`` are two."""
+
+    def __len__(self) -> int: ...
+
+    def batch(self, indices: np.ndarray) -> dict[str, torch.Tensor]: ...
+
+    def normalizer_stats(self) -> dict[str, Any]: ...
+
+
+class InMemoryWindows:
+    """Windows already cut, held as tensors with a leading window axis: ``observation.state`` (W, To, Ds),
+    ``observation.point_cloud`` (W, To, N, C), ``action`` (W, H, Da). For synthetic problems and data made
+    in a script; ``train(config, data=InMemoryWindows(...))`` trains on them."""
+
+    def __init__(self, windows: dict[str, torch.Tensor], attrs: dict[str, Any] | None = None):
+        missing = [k for k in (STATE, POINT_CLOUD, ACTION) if k not in windows]
+        if missing:
+            raise ValueError(f"in-memory windows need {[STATE, POINT_CLOUD, ACTION]}; missing {missing}")
+        lengths = {k: len(windows[k]) for k in (STATE, POINT_CLOUD, ACTION)}
+        if len(set(lengths.values())) != 1:
+            raise ValueError(f"the in-memory windows differ in number: {lengths}")
+        self.windows = {k: torch.as_tensor(windows[k], dtype=torch.float32) for k in (STATE, POINT_CLOUD, ACTION)}
+        self.attrs = dict(attrs or {})
+        self.n_obs_steps = self.windows[STATE].shape[1]
+        self.horizon = self.windows[ACTION].shape[1]
+
+    def __len__(self) -> int:
+        return len(self.windows[ACTION])
+
+    def batch(self, indices: np.ndarray) -> dict[str, torch.Tensor]:
+        idx = torch.as_tensor(np.asarray(indices), dtype=torch.long)
+        return {k: v[idx] for k, v in self.windows.items()}
+
+    def normalizer_stats(self) -> dict[str, Any]:
+        w = self.windows
+        return {ACTION: w[ACTION].flatten(0, 1), STATE: w[STATE].flatten(0, 1),
+                POINT_CLOUD: torch.stack([w[POINT_CLOUD].amin(dim=(0, 1, 2)), w[POINT_CLOUD].amax(dim=(0, 1, 2))])}
+
+
+def data_shapes(data: Demonstrations | WindowSource) -> dict[str, int]:
+    """state_dim, action_dim and n_points of a dataset or of a window source (from its first window)."""
+    if isinstance(data, Demonstrations):
+        d = data.data
+        return dict(state_dim=d["state"].shape[1], action_dim=d["action"].shape[1], n_points=d["point_cloud"].shape[1])
+    first = data.batch(np.array([0]))
+    return dict(state_dim=first[STATE].shape[-1], action_dim=first[ACTION].shape[-1],
+                n_points=first[POINT_CLOUD].shape[2])

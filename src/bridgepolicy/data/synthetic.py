@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
-from bridgepolicy.policies.base import ACTION, POINT_CLOUD, STATE
+from bridgepolicy.keys import ACTION, POINT_CLOUD, STATE
 
 
 @dataclass

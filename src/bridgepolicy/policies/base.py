@@ -9,13 +9,14 @@ normalised units. Everything a user touches lives here:
 * ``select_action(obs) -> (B, Da)`` with an observation history and a queue of ``n_action_steps``;
 * ``reset()``; ``save_pretrained(dir)`` / ``from_pretrained(dir)`` (``config.json`` + ``model.safetensors``).
 
-Batch keys: ``observation.state`` (B, To, Ds), ``observation.point_cloud`` (B, To, N, C), ``action``
-(B, H, Da). For ``select_action`` the observation may also be a single step: (B, Ds) and (B, N, C).
+Batch keys (``bridgepolicy.keys``): ``observation.state`` (B, To, Ds), ``observation.point_cloud``
+(B, To, N, C), ``action`` (B, H, Da). For ``select_action`` the observation may also be a single step:
+(B, Ds) and (B, N, C). The config owns the data windows (``horizon``, ``n_obs_steps``, ``n_action_steps``):
+the training data is cut to ``config.windows``.
 """
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import json
 import os
@@ -31,11 +32,12 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from bridgepolicy.configs import from_dict, to_dict
+from bridgepolicy.control import ActionChunker
+from bridgepolicy.keys import ACTION, POINT_CLOUD, STATE
 from bridgepolicy.networks.encoders import EncoderConfig, ObservationEncoder
 from bridgepolicy.networks.unet import UNET_PRESETS, ConditionalUnet1D, UNetConfig
 from bridgepolicy.normalize import MinMaxNormalizer
 
-STATE, POINT_CLOUD, ACTION = "observation.state", "observation.point_cloud", "action"
 CONFIG_NAME, WEIGHTS_NAME = "config.json", "model.safetensors"
 FEW_POINTS_POLICIES = ("resample", "error")
 
@@ -71,6 +73,11 @@ class PolicyConfig:
                 f"n_obs_steps - 1 + n_action_steps = {self.n_obs_steps - 1 + self.n_action_steps} "
                 f"exceeds horizon {self.horizon}: the executed actions must lie inside the chunk"
             )
+
+    @property
+    def windows(self) -> dict[str, int]:
+        """The training windows this policy reads: arguments of ``WindowDataset``."""
+        return dict(horizon=self.horizon, n_obs_steps=self.n_obs_steps, n_action_steps=self.n_action_steps)
 
 
 _REGISTRY: dict[str, type["Policy"]] = {}
@@ -154,28 +161,28 @@ class Policy(nn.Module):
 
     @torch.inference_mode()
     def select_action(self, obs: dict[str, Any], generator: torch.Generator | None = None) -> torch.Tensor:
-        """One action (B, Da) per call. Single-step observations fill a history of n_obs_steps (the first
-        is repeated until it is full, as DP3's dataset pads episode starts); stacked ones replace it."""
-        c = self.config
+        """One action (B, Da) per call. Single-step observations (B, Ds), (B, N, C) are checked and kept in
+        a history of n_obs_steps (``bridgepolicy.control.ActionChunker``); stacked ones (B, To, ...) are
+        used as they are. A new chunk is predicted when the n_action_steps queued actions run out."""
         state = _as_tensor(obs, STATE, self.device)
+        predict = lambda stacked: self.predict_action_chunk(stacked, generator)  # noqa: E731
         if state.dim() == 2:
-            step = {STATE: state, POINT_CLOUD: _as_tensor(obs, POINT_CLOUD, self.device)}
-            if not self._obs_history:
-                self._obs_history.extend([step] * c.n_obs_steps)
-            self._obs_history.append(step)
-            stacked = {k: torch.stack([h[k] for h in self._obs_history], dim=1) for k in (STATE, POINT_CLOUD)}
-        else:
-            stacked = obs
-        if not self._action_queue:
-            chunk = self.predict_action_chunk(stacked, generator)
-            start = c.n_obs_steps - 1
-            self._action_queue.extend(chunk[:, start : start + c.n_action_steps].unbind(dim=1))
-        return self._action_queue.popleft()
+            return self._chunker.step(obs, predict)
+        self.check_observation(obs, stacked=True)
+        if not self._chunker.queue:
+            self._chunker.push_chunk(predict(obs))
+        return self._chunker.queue.popleft()
+
+    @property
+    def queued_actions(self) -> int:
+        """How many actions of the last chunk ``select_action`` still has to hand out."""
+        return len(self._chunker.queue)
 
     def reset(self) -> None:
         """Forget the observation history and queued actions (call at the start of each episode)."""
-        self._obs_history: collections.deque = collections.deque(maxlen=self.config.n_obs_steps)
-        self._action_queue: collections.deque = collections.deque()
+        c = self.config
+        self._chunker = ActionChunker(c.n_obs_steps, c.n_action_steps,
+                                      check=lambda frame: self.check_observation(frame, stacked=False))
 
     def num_parameters(self, module: nn.Module | None = None) -> int:
         return sum(p.numel() for p in (module or self).parameters())
@@ -218,29 +225,38 @@ class Policy(nn.Module):
         return policy.to(map_location).eval()
 
     # -- validation ---------------------------------------------------------------------------------
-    def _prepare_obs(self, obs: dict[str, Any], stacked: bool) -> dict[str, torch.Tensor]:
-        """Check keys, shapes and values; fit the cloud to n_points; normalise. Returns
-        {"state": (B, To, Ds), "point_cloud": (B, To, n_points, point_channels)}."""
+    def check_observation(self, obs: dict[str, Any], stacked: bool = True) -> dict[str, torch.Tensor]:
+        """Check keys, shapes and values of an observation and fit its cloud to n_points; raises a ValueError,
+        TypeError or KeyError naming what is wrong. Returns float32 tensors on the policy's device:
+        {STATE: (B, To, Ds), POINT_CLOUD: (B, To, n_points, point_channels)}, or without the To axis
+        for a single step (``stacked=False``)."""
         c = self.config
         state = _as_tensor(obs, STATE, self.device)
         pc = _as_tensor(obs, POINT_CLOUD, self.device)
         To = c.n_obs_steps
-        if state.dim() != 3 or state.shape[1:] != (To, c.state_dim):
+        lead, lead_text = ((To,), f"n_obs_steps={To}, ") if stacked else ((), "")
+        if state.dim() != 2 + stacked or state.shape[1:] != (*lead, c.state_dim):
             raise ValueError(
-                f"{STATE!r} must have shape (B, n_obs_steps={To}, state_dim={c.state_dim}), got {tuple(state.shape)}"
+                f"{STATE!r} must have shape (B, {lead_text}state_dim={c.state_dim}), got {tuple(state.shape)}"
             )
         B = state.shape[0]
-        if pc.dim() != 4 or pc.shape[:2] != (B, To) or pc.shape[-1] < c.point_channels:
+        if pc.dim() != 3 + stacked or pc.shape[: 1 + stacked] != (B, *lead) or pc.shape[-1] < c.point_channels:
             raise ValueError(
-                f"{POINT_CLOUD!r} must have shape (B={B}, n_obs_steps={To}, N, {c.point_channels} or more), "
+                f"{POINT_CLOUD!r} must have shape (B={B}, {lead_text}N, {c.point_channels} or more), "
                 f"got {tuple(pc.shape)}"
             )
         _check_finite(STATE, state)
         _check_finite(POINT_CLOUD, pc)
-        pc = self._fit_point_count(pc[..., : c.point_channels])
+        pc = pc[..., : c.point_channels]
+        pc = self._fit_point_count(pc) if stacked else self._fit_point_count(pc[:, None])[:, 0]
+        return {STATE: state, POINT_CLOUD: pc}
+
+    def _prepare_obs(self, obs: dict[str, Any], stacked: bool) -> dict[str, torch.Tensor]:
+        """``check_observation``, then normalised: {"state": (B, To, Ds), "point_cloud": (B, To, n_points, C)}."""
+        checked = self.check_observation(obs, stacked)
         return {
-            "state": self.normalizer.normalize("state", state),
-            "point_cloud": self.normalizer.normalize("point_cloud", pc),
+            "state": self.normalizer.normalize("state", checked[STATE]),
+            "point_cloud": self.normalizer.normalize("point_cloud", checked[POINT_CLOUD]),
         }
 
     def _fit_point_count(self, pc: torch.Tensor) -> torch.Tensor:

@@ -78,6 +78,5 @@ class BridgePolicy(Policy):
 
     def generate(self, cond, obs, generator):
         z_obs = self.aligner(obs["point_cloud"], obs["state"])
-        return unidb.sample(
-            lambda a_t, t: self.a_theta(a_t, z_obs, t, cond), z_obs, self.config.nfe, generator, self.schedule
-        )
+        return unidb.sample(lambda a_t, t: self.a_theta(a_t, z_obs, t, cond), z_obs,
+                            self.schedule.timesteps(self.config.nfe), generator, self.schedule)
