@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
 import functools
 import importlib.metadata
 import json
@@ -130,6 +131,19 @@ def cells(suite: Suite, sweep: dict[str, list[Any]] | None = None) -> list[Cell]
     return [Cell(t, m, s, g) for s in suite.seeds for t in suite.tasks for m in suite.methods for g in grid]
 
 
+def only(all_cells: list[Cell], ids: list[str] | None) -> list[Cell]:
+    """The cells named by id (``--cell door-open__BridgePolicy__seed0``); None keeps them all."""
+    if not ids:
+        return all_cells
+    known = {c.id: c for c in all_cells}
+    unknown = [i for i in ids if i not in known]
+    if unknown:
+        close = difflib.get_close_matches(unknown[0], list(known), n=3)
+        raise ValueError(f"no cell {unknown[0]!r} in this suite" + (f"; did you mean {', '.join(close)}?" if close else
+                                                                  "; `bridgepolicy bench --list` names them"))
+    return [c for c in all_cells if c.id in ids]
+
+
 def shard(all_cells: list[Cell], spec: str | None) -> list[Cell]:
     """'i/n': the cells whose position modulo n is i."""
     if not spec:
@@ -218,13 +232,15 @@ def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_d
 def run_suite(
     suite: Suite, results_dir: Path, data_dir: Path, work_dir: Path, shard_spec: str | None = None,
     sweep: dict[str, list[Any]] | None = None, limit: int | None = None, minutes: float | None = None,
+    cell_ids: list[str] | None = None,
 ) -> list[dict[str, Any]]:
     """Run the suite's missing cells (this shard's share); returns the records made now.
 
     ``minutes`` bounds the run for a machine lent for a while: a cell starts only if, at the median time
     of the suite's cells done so far, it would end within that many minutes of the start (before any cell
     is done, a cell starts while time is left). Stopping between cells loses nothing."""
-    todo = [c for c in shard(cells(suite, sweep), shard_spec) if not result_path(results_dir, c).exists()]
+    chosen = shard(only(cells(suite, sweep), cell_ids), shard_spec)
+    todo = [c for c in chosen if not result_path(results_dir, c).exists()]
     _git_commit()  # before the first cell: a commit made while the suite runs is not the code running
     finished = load_results(results_dir)
     t0, done = time.perf_counter(), []
@@ -248,14 +264,14 @@ def run_suite(
 
 def suite_status(
     suite: Suite, results_dir: Path, work_dir: Path, shard_spec: str | None = None,
-    sweep: dict[str, list[Any]] | None = None,
+    sweep: dict[str, list[Any]] | None = None, cell_ids: list[str] | None = None,
 ) -> list[dict[str, Any]]:
     """Where each cell of the suite (this shard's share) stands: "done" with its result, "started" with the
     step of its newest checkpoint (a rerun resumes there), or "todo"."""
     from bridgepolicy.train import latest_checkpoint
 
     rows = []
-    for cell in shard(cells(suite, sweep), shard_spec):
+    for cell in shard(only(cells(suite, sweep), cell_ids), shard_spec):
         result = result_path(results_dir, cell)
         row: dict[str, Any] = {"cell": cell.id, "state": "todo"}
         if result.exists():

@@ -223,6 +223,8 @@ def _run(args: argparse.Namespace) -> int:
 def _bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--suite", default="cpu8", help="a suite of bridgepolicy.bench.SUITES (default: cpu8)")
     p.add_argument("--shard", help="I/N: take the cells whose index modulo N is I")
+    p.add_argument("--cell", action="append", metavar="ID", help="only this cell (repeatable), e.g. "
+                   "door-open__BridgePolicy__seed0; --list names them")
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2", help="cross the cells with config values")
     p.add_argument("--limit", type=int, help="run at most this many cells now")
     p.add_argument("--minutes", type=float, help="start no cell that would end (at the median cell time so far) "
@@ -243,8 +245,8 @@ def _bench(args: argparse.Namespace) -> int:
     root = Path(args.root)
     results, runs = root / "results" / suite.name, root / "runs" / suite.name
     if args.list:
-        return _bench_list(suite, suite_status(suite, results, runs, args.shard, sweep))
-    run_suite(suite, results, root / "data", runs, args.shard, sweep, args.limit, args.minutes)
+        return _bench_list(suite, suite_status(suite, results, runs, args.shard, sweep, args.cell))
+    run_suite(suite, results, root / "data", runs, args.shard, sweep, args.limit, args.minutes, args.cell)
     return 0
 
 
