@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from bridgepolicy.policies import make_policy
+from bridgepolicy.train import training_step
 
 HEADS = ("bridge", "diffusion", "flow", "regression")
 DEVICE = torch.device("cpu")  # set by --device
@@ -133,12 +134,8 @@ def inference_rows(presets: list[str], n_points: int) -> list[str]:
 
 
 def train_step(p, opt, batch, bf16: bool = False) -> None:
-    """One optimiser step as train.py takes it (forward and loss under autocast when bf16)."""
-    with torch.autocast(DEVICE.type, dtype=torch.bfloat16, enabled=bf16):
-        loss, _ = p(batch)
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    opt.step()
+    """One optimiser step, the one train.py takes (``bridgepolicy.train.training_step``)."""
+    training_step(p, batch, opt, bf16=bf16)
 
 
 def training_rows(presets: list[str], n_points: int, batch: int) -> list[str]:

@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from bridgepolicy.bench import SUITES, cells, get_suite, run_suite, shard
+from bridgepolicy.bench import SUITES, CellCosts, cells, get_suite, only, run_suite, shard
+from bridgepolicy.configs import parse_sweep
 from bridgepolicy.bench_report import default_report_path, paper_results
 from bridgepolicy.cli import main
 
@@ -20,6 +21,35 @@ def test_cells_cover_the_suite_and_shards_split_them_disjointly():
     assert len(swept) == 192 and swept[0].id.endswith("__policy.lam=0.1")
     with pytest.raises(ValueError, match="I/N"):
         shard(all_cells, "3/3")
+
+
+def test_cells_can_be_named_one_by_one_and_a_wrong_name_gets_the_close_ones():
+    all_cells = cells(get_suite("cpu8"))
+    picked = only(all_cells, ["door-open__DP3__seed2", "dial-turn__BridgePolicy__seed0"])
+    assert [c.id for c in picked] == ["dial-turn__BridgePolicy__seed0", "door-open__DP3__seed2"]  # suite order
+    assert only(all_cells, None) == all_cells
+    with pytest.raises(ValueError, match="did you mean door-open__BridgePolicy__seed"):
+        only(all_cells, ["door-open__Bridge__seed0"])
+
+
+def test_sweep_values_parse_as_json_where_they_can():
+    assert parse_sweep(["policy.lam=0.118,0.196", "policy.loss=l1,l2", "policy.aT_as_input=true,false"]) == {
+        "policy.lam": [0.118, 0.196], "policy.loss": ["l1", "l2"], "policy.aT_as_input": [True, False]}
+    with pytest.raises(ValueError, match="KEY=V1,V2"):
+        parse_sweep(["policy.lam"])
+
+
+def test_cell_costs_count_only_cells_that_ran_in_one_go_in_their_medians():
+    def rec(method, seconds, steps_this_run, per_step):
+        return {"method": method, "cell_seconds": seconds, "steps_this_run": steps_this_run, "config": {"steps": 10},
+                "seconds_per_step": per_step, "final_eval_seconds": 30.0, "machine": {"cpus": 2}}
+
+    records = [rec("A", 100, 10, 0.2), rec("A", 300, 10, 0.4), rec("B", 200, 10, 0.3), rec("B", 5, 2, 9.9)]
+    cost = CellCosts.of(records)
+    assert (cost.cells, cost.whole_cells, cost.median_cell_seconds) == (4, 3, 200)
+    assert cost.median_step_seconds == {"A": pytest.approx(0.3), "B": 0.3}  # the resumed cell left out
+    assert cost.total_seconds == 605 and cost.hours_for(36) == pytest.approx(2.0) and cost.cpus == ["2"]
+    assert CellCosts.of([]).hours_for(5) is None
 
 
 def test_each_suite_has_a_report_of_its_own():

@@ -171,6 +171,21 @@ def test_act_keeps_a_history_and_asks_for_a_chunk_every_n_action_steps(server, c
     np.testing.assert_allclose(np.stack(actions[:4]), chunk[1:5], atol=1e-6)
 
 
+def test_act_refuses_a_bad_frame_before_sending_it_and_keeps_its_history(server):
+    rng = np.random.default_rng(8)
+    state, cloud = rng.standard_normal(9).astype(np.float32), rng.standard_normal((64, 3)).astype(np.float32)
+    with PolicyClient(_url(server)) as client:
+        before = client.stats()["requests"]
+        first = client.act(state, cloud, seed=0)
+        with pytest.raises(ValueError, match="NaN or inf"):
+            client.act(np.full(9, np.nan, np.float32), cloud)
+        with pytest.raises(ValueError, match="state_dim=9"):
+            client.act(np.zeros(5, np.float32), cloud)
+        assert client.stats()["requests"] - before == 1  # nothing was sent for the bad frames
+        client.reset()
+        np.testing.assert_array_equal(client.act(state, cloud, seed=0), first)
+
+
 def test_warmup_runs_inferences_and_an_unfitted_policy_is_refused(checkpoint):
     srv = PolicyServer(load_policy(checkpoint), ServerConfig(port=0, warmup=2))
     assert len(srv.warmup()) == 2

@@ -1,5 +1,6 @@
 """Training and evaluation end to end, through the real simulator, at smoke size."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -182,6 +183,35 @@ def test_a_dataset_whose_action_dimension_differs_from_the_environment_is_refuse
     result = train(tiny(path, tmp_path / "run", steps=2, eval={"final": False}))
     with pytest.raises(ValueError, match="acts in 3 dimensions.*MetaWorld's action is 4-dim"):
         evaluate(result.policy, env_config_for(d.attrs), episodes=1)
+
+
+def test_key_value_pairs_parse_as_json_where_they_can_and_a_bare_key_is_refused():
+    from bridgepolicy.configs import parse_assignments
+
+    got = parse_assignments(["lr=3e-4", "policy.unet.down_dims=[16,32]", "progress=false", "device=cuda:1",
+                             "eval.env.task=reach"])
+    assert got == {"lr": 3e-4, "policy": {"unet": {"down_dims": [16, 32]}}, "progress": False, "device": "cuda:1",
+                   "eval": {"env": {"task": "reach"}}}
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        parse_assignments(["lr"])
+
+
+def test_in_memory_windows_train_and_must_fit_the_policys_windows(tmp_path):
+    from bridgepolicy.data.dataset import InMemoryWindows
+    from bridgepolicy.data.synthetic import TwoModeProblem
+    from bridgepolicy.smoke import two_mode_config
+
+    problem = TwoModeProblem()
+    windows = InMemoryWindows(problem.batch(64, torch.Generator().manual_seed(0)))
+    result = train(two_mode_config("regression", problem, 3, 0, tmp_path / "ok", batch_size=16), data=windows)
+    assert result.steps == 3 and len(result.history) == 3 and (tmp_path / "ok" / "policy" / "config.json").is_file()
+    with pytest.raises(ValueError, match="in-memory windows have"):
+        train(two_mode_config("regression", problem, 3, 0, tmp_path / "a", batch_size=16, n_obs_steps=1), data=windows)
+    with pytest.raises(ValueError, match="val_ratio needs episodes"):
+        config = two_mode_config("regression", problem, 3, 0, tmp_path / "b", batch_size=16)
+        train(dataclasses.replace(config, val_ratio=0.5), data=windows)
+    with pytest.raises(ValueError, match="missing"):
+        InMemoryWindows({k: v for k, v in problem.batch(4).items() if k != "action"})
 
 
 def test_wilson_interval_is_sound_at_the_extremes():

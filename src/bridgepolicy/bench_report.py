@@ -17,6 +17,48 @@ from bridgepolicy.viz import figure
 
 GROUP_TITLES = {"easy": "Easy", "medium": "Medium", "hard": "Hard", "very_hard": "Very Hard"}
 
+# The page's fixed text, in the order the page reads; the functions below add the numbers.
+TEXT = {
+    "protocol_tail": [
+        "- entries are mean ± std over seeds; the paper's numbers (3000 epochs, GPU scale) stand beside ours.",
+    ],
+    "summary": (
+        "Ours: per seed, the mean over the group's tasks in this suite, then mean ± std over the seeds that have "
+        "every task of the group done (n). \"paper, these tasks\": the paper's per-task numbers averaged over the "
+        "same tasks. \"paper Table 1\": the paper's mean over every task of the group, for context."
+    ),
+    "per_seed": (
+        "Each entry gives a cell's evaluations in the order of training (the last is **final**), the seeds side by "
+        "side; - is a cell not done yet."
+    ),
+    "pooled": (
+        "Each entry is the difference of the pooled success rates with its 95% interval (Newcombe's score method); "
+        "**bold** where the interval excludes 0. Pooling treats the seeds' episodes as one sample, so the interval "
+        "leaves out the spread between training seeds."
+    ),
+    "over_tasks": (
+        "Each entry is the mean over the tasks of the difference of the mean success over seeds, with a 95% interval "
+        "from the per-seed rates (Welch's t, Satterthwaite's degrees of freedom), so it counts the spread between "
+        "training seeds as well as the episodes' noise; **bold** where it excludes 0; - until every task of the "
+        "column has at least 2 seeds for both methods. With 3 seeds a task, these intervals are wide: the spread "
+        "between seeds is itself estimated from 3 numbers. Intervals are cut to [-1, +1], the range of a "
+        "difference of success rates."
+    ),
+    "curve_lr": (
+        "The learning rate follows one cosine schedule over the whole run, so the success at step 1000 here is not "
+        "that of a 1000-step run."
+    ),
+}
+
+
+def _section(title: str, intro: str, columns: list[str]) -> list[str]:
+    """A section's heading, its fixed text and the head of its table."""
+    return [f"## {title}", "", intro, "", _row(columns), "|---" * len(columns) + "|"]
+
+
+def _row(cells: list[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
 
 @functools.cache
 def _paper() -> dict[str, Any]:
@@ -124,28 +166,51 @@ def compute_cost(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
     ]
 
 
-def _header(suite: Suite, records: list[dict[str, Any]], title: str, detail: str = "") -> list[str]:
-    """The title, the suite's description, and how many of its cells the page is made of."""
+def _header(suite: Suite, records: list[dict[str, Any]], title: str, detail: str = "", after: str = ""
+            ) -> list[str]:
+    """The title, the suite's description, and how many of its cells the page is made of (``detail`` after
+    the count, ``after`` after the sentence)."""
     n_cells = len(suite.tasks) * len(suite.methods) * len(suite.seeds)
     return [f"# {title}: suite `{suite.name}`", "", suite.description, "",
             f"Cells done: {len(records)} of {n_cells}{detail}. Made by `bridgepolicy bench --suite {suite.name}` and "
-            f"`bridgepolicy bench-report --suite {suite.name}`."]
+            f"`bridgepolicy bench-report --suite {suite.name}`." + (f" {after}" if after else "")]
 
 
 def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) -> Path:
+    """The suite's page, section by section as it reads, from the result files of ``results_dirs``."""
     if isinstance(results_dirs, (str, Path)):
         results_dirs = [Path(results_dirs)]
     records = merged_results(suite, results_dirs)
     if suite.kind == "curve":
         return _write_curve(suite, records, out_md)
-    paper = paper_results()
-    _, episodes = _evaluation(suite)
-    final, best = _table(records, "final_success_rate"), _table(records, "best5_success_rate")
-    fingerprints = dataset_fingerprints(records)
+    final = _table(records, "final_success_rate")
+    groups: dict[str, list[str]] = defaultdict(list)
+    for task in suite.tasks:
+        groups[difficulty_of(task)].append(task)
     lines = [
         *_header(suite, records, "Benchmark results",
                  f" ({len(suite.tasks)} tasks x {len(suite.methods)} methods x {len(suite.seeds)} seeds)"),
         "",
+        *_protocol(suite, records),
+        *_group_tables(suite, records, groups),
+        *_summary(suite, records, groups),
+        *_per_seed(suite, records),
+        *_against_baselines(suite, records),
+        *_over_tasks(suite, final, groups),
+        *_verdicts(suite, final),
+    ]
+    png = out_md.parent / "img" / f"results_{suite.name}.png"
+    if records:
+        _plot(suite, final, png)
+        lines += [f"![success per method and task](img/{png.name})", ""]
+    return _write(out_md, lines)
+
+
+def _protocol(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
+    """What every cell was given: data, training, evaluation, and what the cells cost."""
+    _, episodes = _evaluation(suite)
+    fingerprints = dataset_fingerprints(records)
+    return [
         "## Protocol",
         "",
         f"- demonstrations: {suite.episodes} successful expert episodes per task (seeds from 0), "
@@ -157,41 +222,34 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
         f"- evaluation: {episodes}; **final** is the last checkpoint's success, "
         "**best** the mean of the best (up to 5) evaluations during training (the paper's best-5; optimistic);",
         *compute_cost(suite, records),
-        "- entries are mean ± std over seeds; the paper's numbers (3000 epochs, GPU scale) stand beside ours.",
+        *TEXT["protocol_tail"],
         *([f"- {suite.budget_note}."] if suite.budget_note else []),
         "",
     ]
-    groups: dict[str, list[str]] = defaultdict(list)
-    for task in suite.tasks:
-        groups[difficulty_of(task)].append(task)
+
+
+def _group_tables(suite: Suite, records: list[dict[str, Any]], groups: dict[str, list[str]]) -> list[str]:
+    """One table per difficulty group, in the paper's appendix layout: final, best and the paper's row."""
+    paper = paper_results()
+    final, best = _table(records, "final_success_rate"), _table(records, "best5_success_rate")
+    lines = []
     for level in DIFFICULTY:
         tasks = groups.get(level)
         if not tasks:
             continue
-        lines += [f"## MetaWorld {GROUP_TITLES[level]}", "", "| method | " + " | ".join(tasks) + " | group mean |",
+        lines += [f"## MetaWorld {GROUP_TITLES[level]}", "", _row(["method", *tasks, "group mean"]),
                   "|---" * (len(tasks) + 2) + "|"]
         for method in suite.methods:
             for label, table in (("final", final), ("best", best)):
-                cells = [_fmt(table[method][t]) for t in tasks]
                 means = [np.mean(table[method][t]) for t in tasks if table[method][t]]
                 group = f"{np.mean(means):.2f}" if len(means) == len(tasks) else "-"
-                lines.append(f"| {method} ({label}) | " + " | ".join(cells) + f" | {group} |")
+                lines.append(_row([f"{method} ({label})", *(_fmt(table[method][t]) for t in tasks), group]))
             ref = [paper.get(t, {}).get(method) for t in tasks]
             if any(ref):
-                cells = [f"{v[0]:.2f}±{v[1]:.2f}" if v else "-" for v in ref]
                 group = f"{np.mean([v[0] for v in ref]):.2f}" if all(ref) else "-"
-                lines.append(f"| {method} (paper) | " + " | ".join(cells) + f" | {group} |")
+                lines.append(_row([f"{method} (paper)", *(f"{v[0]:.2f}±{v[1]:.2f}" if v else "-" for v in ref), group]))
         lines.append("")
-    lines += _summary(suite, records, groups)
-    lines += _per_seed(suite, records)
-    lines += _against_baselines(suite, records)
-    lines += _over_tasks(suite, final, groups)
-    lines += _verdicts(suite, final)
-    png = out_md.parent / "img" / f"results_{suite.name}.png"
-    if records:
-        _plot(suite, final, png)
-        lines += [f"![success per method and task](img/{png.name})", ""]
-    return _write(out_md, lines)
+    return lines
 
 
 def _per_seed(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
@@ -201,10 +259,8 @@ def _per_seed(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
     if not steps:
         return []
     seeds = " / ".join(f"seed {s}" for s in suite.seeds)
-    lines = [f"## Every cell, step by step (success at steps {', '.join(map(str, steps))}; {seeds})", "",
-             "Each entry gives a cell's evaluations in the order of training (the last is **final**), the seeds "
-             "side by side; - is a cell not done yet.", "",
-             "| task | " + " | ".join(suite.methods) + " |", "|---" * (len(suite.methods) + 1) + "|"]
+    lines = _section(f"Every cell, step by step (success at steps {', '.join(map(str, steps))}; {seeds})",
+                     TEXT["per_seed"], ["task", *suite.methods])
     for task in suite.tasks:
         row = []
         for method in suite.methods:
@@ -229,12 +285,8 @@ def _summary(suite: Suite, records: list[dict], groups: dict[str, list[str]]) ->
     levels = [lv for lv in DIFFICULTY if groups.get(lv)]
     table1 = paper_table1()
     paper = paper_results()
-    lines = ["## Summary: group means (the layout of the paper's Table 1)", "",
-             "Ours: per seed, the mean over the group's tasks in this suite, then mean ± std over the seeds that "
-             "have every task of the group done (n). \"paper, these tasks\": the paper's per-task numbers averaged "
-             "over the same tasks. \"paper Table 1\": the paper's mean over every task of the group, for context.",
-             "", "| method | " + " | ".join(GROUP_TITLES[lv] for lv in levels) + " | mean of groups |",
-             "|---" * (len(levels) + 2) + "|"]
+    lines = _section("Summary: group means (the layout of the paper's Table 1)", TEXT["summary"],
+                     ["method", *(GROUP_TITLES[lv] for lv in levels), "mean of groups"])
     for method in suite.methods:
         for label, metric in (("final", "final_success_rate"), ("best", "best5_success_rate")):
             per_group = [_group_means_per_seed(records, metric, method, groups[lv]) for lv in levels]
@@ -281,12 +333,8 @@ def _against_baselines(suite: Suite, records: list[dict], ours: str = "BridgePol
     others = [m for m in suite.methods if m != ours]
     if ours not in suite.methods or not others:
         return []
-    lines = [f"## {ours} minus each baseline (final success, episodes pooled over seeds)", "",
-             "Each entry is the difference of the pooled success rates with its 95% interval (Newcombe's score "
-             "method); **bold** where the interval excludes 0. Pooling treats the seeds' episodes as one sample, "
-             "so the interval leaves out the spread between training seeds.", "",
-             "| baseline | " + " | ".join(suite.tasks) + " | better / no difference / worse |",
-             "|---" * (len(suite.tasks) + 2) + "|"]
+    lines = _section(f"{ours} minus each baseline (final success, episodes pooled over seeds)", TEXT["pooled"],
+                     ["baseline", *suite.tasks, "better / no difference / worse"])
     for other in others:
         cells, tally = [], [0, 0, 0]
         for task in suite.tasks:
@@ -342,14 +390,8 @@ def _over_tasks(suite: Suite, final: dict[str, dict[str, list[float]]], groups: 
     columns = [(GROUP_TITLES[lv], groups[lv]) for lv in levels]
     if len(levels) > 1:
         columns.append((f"all {len(suite.tasks)} tasks", list(suite.tasks)))
-    lines = [f"## {ours} minus each baseline over tasks (final success, with the spread between seeds)", "",
-             "Each entry is the mean over the tasks of the difference of the mean success over seeds, with a 95% "
-             "interval from the per-seed rates (Welch's t, Satterthwaite's degrees of freedom), so it counts the "
-             "spread between training seeds as well as the episodes' noise; **bold** where it excludes 0; - until "
-             "every task of the column has at least 2 seeds for both methods. With 3 seeds a task, these intervals "
-             "are wide: the spread between seeds is itself estimated from 3 numbers. Intervals are cut to "
-             "[-1, +1], the range of a difference of success rates.", "",
-             "| baseline | " + " | ".join(title for title, _ in columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    lines = _section(f"{ours} minus each baseline over tasks (final success, with the spread between seeds)",
+                     TEXT["over_tasks"], ["baseline", *(title for title, _ in columns)])
     for other in others:
         cells = []
         for _, tasks in columns:
@@ -437,11 +479,9 @@ def _write_curve(suite: Suite, records: list[dict[str, Any]], out_md: Path) -> P
     steps = sorted({s for c in curves.values() for s in c})
     n_episodes, episodes = _evaluation(suite)
     lines = [
-        *_header(suite, records, "Learning curve"),
-        f"Task: {', '.join(suite.tasks)}; "
-        f"{suite.episodes} demonstrations, {suite.n_points} points, preset `{suite.preset}` with "
-        f"{json.dumps(suite.train)}. The learning rate follows one cosine schedule over the whole run, so "
-        "the success at step 1000 here is not that of a 1000-step run.", "",
+        *_header(suite, records, "Learning curve",
+                 after=f"Task: {', '.join(suite.tasks)}; {suite.episodes} demonstrations, {suite.n_points} points, "
+                 f"preset `{suite.preset}` with {json.dumps(suite.train)}. " + TEXT["curve_lr"]), "",
         f"Success rate ({episodes}) of the EMA policy at each evaluation:", "",
         "| method | " + " | ".join(f"step {s}" for s in steps) + " |", "|---" * (len(steps) + 1) + "|",
     ]

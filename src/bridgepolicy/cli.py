@@ -220,8 +220,13 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bench_arguments(p: argparse.ArgumentParser) -> None:
+def _suite_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--suite", default="cpu8", help="a suite of bridgepolicy.bench.SUITES (default: cpu8)")
+    p.add_argument("--root", default="benchmarks", help="results/SUITE, data/ and runs/SUITE live here")
+
+
+def _bench_arguments(p: argparse.ArgumentParser) -> None:
+    _suite_arguments(p)
     p.add_argument("--shard", help="I/N: take the cells whose index modulo N is I")
     p.add_argument("--cell", action="append", metavar="ID", help="only this cell (repeatable), e.g. "
                    "door-open__BridgePolicy__seed0; --list names them")
@@ -229,7 +234,6 @@ def _bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--limit", type=int, help="run at most this many cells now")
     p.add_argument("--minutes", type=float, help="start no cell that would end (at the median cell time so far) "
                    "more than this many minutes from now")
-    p.add_argument("--root", default="benchmarks", help="results/SUITE, data/ and runs/SUITE live here")
     p.add_argument("--list", action="store_true", help="print where each cell stands (done, started, todo); run nothing")
 
 
@@ -271,8 +275,7 @@ def _bench_list(suite, rows: list[dict]) -> int:
 
 
 def _bench_report_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--suite", default="cpu8")
-    p.add_argument("--root", default="benchmarks")
+    _suite_arguments(p)
     p.add_argument("--results", nargs="+", help="result folders to merge (default: ROOT/results/SUITE)")
     p.add_argument("--out", help="report to write (default: docs/results.md; docs/learning-curve[-NAME].md for a curve suite)")
 

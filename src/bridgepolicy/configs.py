@@ -50,6 +50,12 @@ def _coerce(hint: Any, value: Any, path: str) -> Any:
     return value
 
 
+def check_choice(name: str, value: Any, choices: tuple) -> None:
+    """Refuse a config value outside its choices, naming them."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}")
+
+
 def replace(config: C, **overrides: Any) -> C:
     """dataclasses.replace with the same unknown-key error as ``from_dict``."""
     merged = {**{f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.init}}

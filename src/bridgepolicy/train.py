@@ -280,13 +280,7 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
         batch = {k: v.to(device) for k, v in dataset.batch(epoch_order[pos]).items()}
         torch.manual_seed(_noise_seed(config.seed, rank, step))  # the heads' t and noise for this step
         policy.on_train_step(step, total)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
-            loss, metrics = model(batch)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if config.grad_clip:
-            metrics["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), config.grad_clip))
-        opt.step()
+        metrics = training_step(model, batch, opt, config.precision == "bf16", config.grad_clip)
         sched.step()
         if config.ema:
             ema.step(policy.parameters())
@@ -333,6 +327,21 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
     writer.close()
     return TrainResult(out, final_policy, step, seconds, history, evaluations, final_eval, summary)
+
+
+def training_step(model: torch.nn.Module, batch: dict[str, torch.Tensor], opt: torch.optim.Optimizer,
+                  bf16: bool = False, grad_clip: float = 0.0) -> dict[str, float]:
+    """The optimiser step of every head: forward and loss (under bfloat16 autocast when ``bf16``; weights and
+    optimiser stay float32), backward, the gradient norm clipped to ``grad_clip`` when it is set, AdamW."""
+    device_type = next(model.parameters()).device.type
+    with torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16):
+        loss, metrics = model(batch)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if grad_clip:
+        metrics["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip))
+    opt.step()
+    return metrics
 
 
 @torch.no_grad()

@@ -16,7 +16,7 @@ import torch
 from bridgepolicy.keys import ACTION, POINT_CLOUD, STATE
 
 
-@dataclass
+@dataclass(frozen=True)
 class TwoModeProblem:
     state_dim: int = 2
     action_dim: int = 2

@@ -31,7 +31,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from bridgepolicy.configs import from_dict, to_dict
+from bridgepolicy.configs import check_choice, from_dict, to_dict
 from bridgepolicy.control import ActionChunker
 from bridgepolicy.keys import ACTION, POINT_CLOUD, STATE
 from bridgepolicy.networks.encoders import EncoderConfig, ObservationEncoder
@@ -46,26 +46,40 @@ FEW_POINTS_POLICIES = ("resample", "error")
 class PolicyConfig:
     """What every head shares: data shapes, the encoder, the U-Net. Defaults are the paper's."""
 
+    # What the policy reads and writes: sizes of the data
     state_dim: int = 9
+    """Ds, the robot state's size (MetaWorld: 9)."""
     action_dim: int = 4
-    horizon: int = 8
-    n_obs_steps: int = 2
-    n_action_steps: int = 4
+    """Da, the action's size (MetaWorld: 4)."""
     n_points: int = 512
+    """N, the points of each cloud."""
     point_channels: int = 3
-    # A cloud with fewer than n_points points: "resample" repeats its points cyclically up to
-    # n_points (exactly neutral for the max-pooled encoders) and warns once; "error" refuses it.
-    few_points: str = "resample"
+    """C, the channels of each point the encoders read (3: xyz; extra channels such as colour are dropped)."""
+    # The shared stack
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     unet: UNetConfig = field(default_factory=lambda: dataclasses.replace(UNET_PRESETS["cpu"]))
+    # The windows (``windows``): the training data is cut to them, and select_action runs by them
+    horizon: int = 8
+    """H, the length of the action chunk the policy predicts."""
+    n_obs_steps: int = 2
+    """To, the observations the policy sees: the current one and To - 1 before it."""
+    n_action_steps: int = 4
+    """The actions of each chunk that are executed, from the last observed step on."""
+    # Input handling
+    few_points: str = "resample"
+    """A cloud with fewer than n_points points: "resample" repeats its points cyclically up to n_points
+    (exactly neutral for the max-pooled encoders) and warns once; "error" refuses it."""
+
+    # value checks of the subclasses' fields: name -> allowed values
+    CHOICES: ClassVar[dict[str, tuple]] = {"few_points": FEW_POINTS_POLICIES}
 
     def __post_init__(self) -> None:
         if isinstance(self.unet, str):
             if self.unet not in UNET_PRESETS:
                 raise ValueError(f"unknown U-Net preset {self.unet!r}; expected one of {list(UNET_PRESETS)}")
             self.unet = dataclasses.replace(UNET_PRESETS[self.unet])
-        if self.few_points not in FEW_POINTS_POLICIES:
-            raise ValueError(f"few_points must be one of {FEW_POINTS_POLICIES}, got {self.few_points!r}")
+        for name, choices in self.CHOICES.items():
+            check_choice(name, getattr(self, name), choices)
         if self.n_obs_steps < 1 or self.n_action_steps < 1:
             raise ValueError("n_obs_steps and n_action_steps must be at least 1")
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:

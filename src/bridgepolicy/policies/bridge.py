@@ -4,6 +4,7 @@ a_T = z_obs (paper Section 3, Algorithms 1 and 2)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -29,10 +30,7 @@ class BridgeConfig(PolicyConfig):
     aT_as_input: bool = False
     aligner: AlignerConfig = field(default_factory=AlignerConfig)
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.loss not in ("l1", "l2"):
-            raise ValueError(f"bridge loss must be 'l1' or 'l2', got {self.loss!r}")
+    CHOICES: ClassVar[dict[str, tuple]] = {**PolicyConfig.CHOICES, "loss": ("l1", "l2")}
 
 
 class BridgePolicy(Policy):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -14,10 +15,7 @@ from bridgepolicy.policies.base import Policy, PolicyConfig
 class RegressionConfig(PolicyConfig):
     loss: str = "l2"  # "l1" or "l2"
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.loss not in ("l1", "l2"):
-            raise ValueError(f"regression loss must be 'l1' or 'l2', got {self.loss!r}")
+    CHOICES: ClassVar[dict[str, tuple]] = {**PolicyConfig.CHOICES, "loss": ("l1", "l2")}
 
 
 class RegressionPolicy(Policy):

@@ -25,8 +25,9 @@ import torch
 
 from bridgepolicy.keys import POINT_CLOUD, STATE
 from bridgepolicy.policies.base import Policy
-from bridgepolicy.serving import protocol
-from bridgepolicy.serving.protocol import ProtocolError, pack
+from bridgepolicy.serving.protocol import (
+    STATS_COMMAND, ProtocolError, action_range, action_reply, error_reply, metadata, pack, parse,
+)
 
 log = logging.getLogger("bridgepolicy.serve")
 
@@ -80,8 +81,8 @@ class PolicyServer:
     def __init__(self, policy: Policy, config: ServerConfig | None = None):
         self.policy = policy.eval()
         self.config = config or ServerConfig()
-        self.action_low, self.action_high = protocol.action_range(policy)
-        self.metadata = protocol.metadata(policy, self.config.max_message_bytes, self.config.max_batch)
+        self.action_low, self.action_high = action_range(policy)
+        self.metadata = metadata(policy, self.config.max_message_bytes, self.config.max_batch)
         self.latency = LatencyStats(self.config.log_every)
         self._jobs: queue.Queue = queue.Queue()
         self._stop = threading.Event()
@@ -95,14 +96,14 @@ class PolicyServer:
         t0 = time.perf_counter()
         req_id = None
         try:
-            request = protocol.parse(message, self.policy, self.config.max_message_bytes, self.config.max_batch)
+            request = parse(message, self.policy, self.config.max_message_bytes, self.config.max_batch)
             req_id = request.id
-            if request.command == protocol.STATS_COMMAND:
+            if request.command == STATS_COMMAND:
                 return pack({"stats": self.stats(), "id": req_id})
             t1 = time.perf_counter()
             chunk, queue_ms, infer_ms = self.submit(request.obs, request.seed)
             timing = {"decode_ms": (t1 - t0) * 1e3, "queue_ms": queue_ms, "infer_ms": infer_ms}
-            reply = protocol.action_reply(chunk, request, self.action_low, self.action_high, timing)
+            reply = action_reply(chunk, request, self.action_low, self.action_high, timing)
             timing["total_ms"] = (time.perf_counter() - t0) * 1e3
             self.latency.record(timing["total_ms"])
             return pack(reply)
@@ -113,7 +114,7 @@ class PolicyServer:
             log.exception("inference failed")
             text = f"internal error: {type(e).__name__}: {e}"
         self.latency.error()
-        return pack(protocol.error_reply(text, req_id))
+        return pack(error_reply(text, req_id))
 
     def stats(self) -> dict[str, Any]:
         return self.latency.summary()
