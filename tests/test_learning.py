@@ -1,6 +1,8 @@
 """Learning on a synthetic problem whose action distribution has two equally likely modes per observation.
 
-Each head trains a small stack on CPU; then 16 chunks are sampled for each of 64 held-out observations.
+Each head trains a small stack on CPU with ``bridgepolicy.train.train`` (the loop every run uses: AdamW,
+cosine warmup, EMA; the returned policy is the EMA one); then 16 chunks are sampled for each of 64
+held-out observations.
 Modes are base(o) +- d with RMS |d| = 0.6; a sample is "near a mode" within RMS 0.15 of it.
 """
 
@@ -28,8 +30,8 @@ def coverage(trained):
 
 @pytest.mark.parametrize("head", ["bridge", "diffusion"])
 def test_generative_heads_produce_both_modes_in_equal_proportion(coverage, head):
-    # measured after 300 steps: bridge 57.9% + mode, 100% of samples near a mode, RMS 0.009 from it;
-    # diffusion 55.2%, 99.8%, RMS 0.046
+    # measured after 300 steps: bridge 58.2% + mode, 100% of samples near a mode, RMS 0.010 from it;
+    # diffusion 54.3%, 100%, RMS 0.041
     stats = coverage(head)
     assert 0.4 < stats["frac_plus"] < 0.65
     assert stats["frac_near_mode"] > 0.95
@@ -38,7 +40,7 @@ def test_generative_heads_produce_both_modes_in_equal_proportion(coverage, head)
 
 
 def test_regression_head_averages_the_modes(coverage):
-    # measured after 300 steps: 0% of samples near a mode, RMS 0.017 from the mean of the modes, 0.594 from either
+    # measured after 300 steps: 0% of samples near a mode, RMS 0.019 from the mean of the modes, 0.592 from either
     stats = coverage("regression")
     assert stats["frac_near_mode"] == 0.0
     assert stats["rms_to_mean"] < 0.05
