@@ -51,9 +51,9 @@ def test_regression_head_averages_the_modes(coverage):
 def test_flow_head_splits_the_modes_and_lands_on_them_with_one_step_per_segment(trained):
     """FlowPolicy's recipe (2 segments, 1 NFE) extrapolates the first segment's velocity to t = 1. Its
     trajectories bend towards the modes only late, so the one-step samples split into the two modes in
-    equal proportion but stop short of them: measured after 2000 steps, 52.9% + mode, RMS 0.311 from the
-    nearest mode and 0.384 from the mean (regression: 0.017). With one step per segment (2 NFE) 62.0% of
-    the samples land within RMS 0.15 of a mode, RMS 0.163 from it."""
+    equal proportion but stop short of them: measured after 2000 steps, 53.4% + mode, RMS 0.305 from the
+    nearest mode and 0.371 from the mean (regression: 0.019). With one step per segment (2 NFE) 68.6% of
+    the samples land within RMS 0.15 of a mode, RMS 0.143 from it."""
     policy = trained("flow", 2000)
     one_step = mode_coverage(policy)
     assert 0.4 < one_step["frac_plus"] < 0.65
