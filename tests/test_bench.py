@@ -11,12 +11,15 @@ from bridgepolicy.bench_report import default_report_path, paper_results
 from bridgepolicy.cli import main
 
 
-def test_cells_cover_the_suite_and_shards_split_them_disjointly():
+def test_cells_cover_the_suite_and_any_number_of_shards_holds_each_cell_exactly_once():
     suite = get_suite("cpu8")
     all_cells = cells(suite)
     assert len(all_cells) == 8 * 4 * 3 and len({c.id for c in all_cells}) == 96
-    parts = [shard(all_cells, f"{i}/3") for i in range(3)]
-    assert sum(len(p) for p in parts) == 96 and not set(parts[0]) & set(parts[1])
+    for n in (1, 2, 3, 5, 7, 96, 100):  # any number of shards, more shards than cells included
+        parts = [shard(all_cells, f"{i}/{n}") for i in range(n)]
+        together = [c for p in parts for c in p]
+        assert len(together) == 96 and sorted(c.id for c in together) == sorted(c.id for c in all_cells)
+        assert max(len(p) for p in parts) - min(len(p) for p in parts) <= 1  # as even as they can be
     swept = cells(suite, {"policy.lam": [0.1, 0.2]})
     assert len(swept) == 192 and swept[0].id.endswith("__policy.lam=0.1")
     with pytest.raises(ValueError, match="I/N"):
