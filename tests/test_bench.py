@@ -31,6 +31,8 @@ def test_cells_can_be_named_one_by_one_and_a_wrong_name_gets_the_close_ones():
     picked = only(all_cells, ["door-open__DP3__seed2", "dial-turn__BridgePolicy__seed0"])
     assert [c.id for c in picked] == ["dial-turn__BridgePolicy__seed0", "door-open__DP3__seed2"]  # suite order
     assert only(all_cells, None) == all_cells
+    swept = only(cells(get_suite("cpu8"), {"precision": ["fp32", "bf16"]}), ["door-open__DP3__seed2"])
+    assert [c.id for c in swept] == ["door-open__DP3__seed2__precision=fp32", "door-open__DP3__seed2__precision=bf16"]
     with pytest.raises(ValueError, match="did you mean door-open__BridgePolicy__seed"):
         only(all_cells, ["door-open__Bridge__seed0"])
 

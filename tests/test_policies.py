@@ -22,7 +22,8 @@ def test_forward_gives_a_finite_loss_whose_gradient_reaches_the_encoder_and_unet
     p = small_policy(head)
     loss, metrics = p(batch)
     assert loss.dim() == 0 and torch.isfinite(loss)
-    assert metrics["loss"] == pytest.approx(loss.item())
+    assert metrics["loss"].dim() == 0 and not metrics["loss"].requires_grad  # read without a sync per step
+    assert metrics["loss"].item() == pytest.approx(loss.item())
     loss.backward()
     for part in (p.encoder, p.unet):
         assert any(q.grad is not None and q.grad.abs().sum() > 0 for q in part.parameters())
@@ -36,7 +37,8 @@ def test_bridge_loss_trains_the_aligner_through_z_obs_and_clip(batch):
     assert any(q.grad is not None and q.grad.abs().sum() > 0 for q in p.aligner.parameters())
     p = small_policy("bridge")
     _, metrics = p(batch)
-    assert metrics["loss"] == pytest.approx(metrics["loss_db"] + 1.0 * metrics["loss_align"], rel=1e-5)
+    m = {k: v.item() for k, v in metrics.items()}
+    assert m["loss"] == pytest.approx(m["loss_db"] + 1.0 * m["loss_align"], rel=1e-5)
 
 
 @pytest.mark.parametrize("head", HEADS)

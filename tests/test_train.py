@@ -44,6 +44,8 @@ def tiny(demos, out, head="bridge", steps=4, **kw):
 def test_every_head_trains_and_is_evaluated_in_the_simulator(demos, tmp_path, head):
     result = train(tiny(demos, tmp_path, head))
     assert result.steps == 4 and np.isfinite(result.history[-1]["loss"])
+    # the heads' tensor metrics are read in bulk at log and checkpoint steps: none is left as a tensor
+    assert all(type(v) in (int, float) for row in result.history for v in row.values())
     ev = result.final_eval
     assert ev["episodes"] == 2 and [r["seed"] for r in ev["per_episode"]] == [100_000, 100_001]
     assert ev["success_rate"] == sum(r["success"] for r in ev["per_episode"]) / 2

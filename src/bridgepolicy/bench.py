@@ -118,8 +118,12 @@ class Cell:
 
     @property
     def id(self) -> str:
-        tag = "".join(f"__{k}={v}" for k, v in self.sweep)
-        return f"{self.task}__{self.method.replace(' ', '_')}__seed{self.seed}{tag}"
+        return self.base_id + "".join(f"__{k}={v}" for k, v in self.sweep)
+
+    @property
+    def base_id(self) -> str:
+        """The id without the sweep's values: the suite's cell that this one varies."""
+        return f"{self.task}__{self.method.replace(' ', '_')}__seed{self.seed}"
 
 
 def cells(suite: Suite, sweep: dict[str, list[Any]] | None = None) -> list[Cell]:
@@ -132,16 +136,17 @@ def cells(suite: Suite, sweep: dict[str, list[Any]] | None = None) -> list[Cell]
 
 
 def only(all_cells: list[Cell], ids: list[str] | None) -> list[Cell]:
-    """The cells named by id (``--cell door-open__BridgePolicy__seed0``); None keeps them all."""
+    """The cells named by id (``--cell door-open__BridgePolicy__seed0``; with a sweep, the id without its
+    values names every swept variant); None keeps them all."""
     if not ids:
         return all_cells
-    known = {c.id: c for c in all_cells}
+    known = {c.id for c in all_cells} | {c.base_id for c in all_cells}
     unknown = [i for i in ids if i not in known]
     if unknown:
-        close = difflib.get_close_matches(unknown[0], list(known), n=3)
+        close = difflib.get_close_matches(unknown[0], sorted(known), n=3)
         raise ValueError(f"no cell {unknown[0]!r} in this suite" + (f"; did you mean {', '.join(close)}?" if close else
                                                                   "; `bridgepolicy bench --list` names them"))
-    return [c for c in all_cells if c.id in ids]
+    return [c for c in all_cells if c.id in ids or c.base_id in ids]
 
 
 def shard(all_cells: list[Cell], spec: str | None) -> list[Cell]:

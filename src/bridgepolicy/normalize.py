@@ -18,6 +18,9 @@ class MinMaxNormalizer(nn.Module):
     def __init__(self, dims: dict[str, int]):
         super().__init__()
         self.names = tuple(dims)
+        # Once seen fitted, the buffers are not read back to check again (a read of the device on every
+        # call, and a graph break under torch.compile); loading a state dict makes it look again.
+        self._known_fitted = False
         for name, d in dims.items():
             self.register_buffer(f"{name}_min", torch.full((d,), float("nan")))
             self.register_buffer(f"{name}_max", torch.full((d,), float("nan")))
@@ -36,11 +39,18 @@ class MinMaxNormalizer(nn.Module):
                 raise ValueError(f"normalizer.fit: {name!r} contains NaN or inf")
             getattr(self, f"{name}_min").copy_(x.amin(0))
             getattr(self, f"{name}_max").copy_(x.amax(0))
+        self._known_fitted = False
         return self
 
     @property
     def fitted(self) -> bool:
-        return all(bool(torch.isfinite(getattr(self, f"{n}_min")).all()) for n in self.names)
+        if not self._known_fitted:
+            self._known_fitted = all(bool(torch.isfinite(getattr(self, f"{n}_min")).all()) for n in self.names)
+        return self._known_fitted
+
+    def _load_from_state_dict(self, *args, **kwargs) -> None:
+        self._known_fitted = False
+        super()._load_from_state_dict(*args, **kwargs)
 
     def _mid_scale(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
         if not self.fitted:

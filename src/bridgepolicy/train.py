@@ -285,13 +285,14 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
         if config.ema:
             ema.step(policy.parameters())
         step += 1
-        metrics = {"step": step, "epoch": epoch, "lr": sched.get_last_lr()[0], **metrics}
-        history.append(metrics)
-        if step % config.log_every == 0 or step == total:
-            writer.log(metrics)
+        history.append({"step": step, "epoch": epoch, "lr": sched.get_last_lr()[0], **metrics})
         bar.update(1)
-        bar.set_postfix(loss=f"{metrics['loss']:.4f}", epoch=epoch)
         periodic = eval_every and step % eval_every == 0 and step < total
+        if step % config.log_every == 0 or step == total or periodic or step % config.checkpoint_every == 0:
+            _read_metrics(history)  # the device is asked for the metrics of the last steps at once
+            if step % config.log_every == 0 or step == total:
+                writer.log(history[-1])
+            bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", epoch=epoch)
         if periodic and rank == 0:
             t_eval = time.perf_counter()
             ev = _evaluate(config, attrs, _ema_policy(policy, ema, config), out / "evals" / f"step_{step:07d}", gifs=0)
@@ -330,7 +331,7 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
 
 
 def training_step(model: torch.nn.Module, batch: dict[str, torch.Tensor], opt: torch.optim.Optimizer,
-                  bf16: bool = False, grad_clip: float = 0.0) -> dict[str, float]:
+                  bf16: bool = False, grad_clip: float = 0.0) -> dict[str, torch.Tensor]:
     """The optimiser step of every head: forward and loss (under bfloat16 autocast when ``bf16``; weights and
     optimiser stay float32), backward, the gradient norm clipped to ``grad_clip`` when it is set, AdamW."""
     device_type = next(model.parameters()).device.type
@@ -339,9 +340,27 @@ def training_step(model: torch.nn.Module, batch: dict[str, torch.Tensor], opt: t
     opt.zero_grad(set_to_none=True)
     loss.backward()
     if grad_clip:
-        metrics["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip))
+        metrics["grad_norm"] = torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip).detach()
     opt.step()
     return metrics
+
+
+def _read_metrics(history: list[dict[str, Any]]) -> None:
+    """Turn the tensor metrics of the newest history entries into floats, with one read of the device."""
+    pending = []
+    for row in reversed(history):
+        keys = [k for k, v in row.items() if isinstance(v, torch.Tensor)]
+        if not keys:
+            break
+        pending.append((row, keys))
+    if not pending:
+        return
+    values = torch.stack([row[k].float().reshape(()) for row, keys in pending for k in keys]).tolist()
+    i = 0
+    for row, keys in pending:
+        for k in keys:
+            row[k] = values[i]
+            i += 1
 
 
 @torch.no_grad()
@@ -358,9 +377,9 @@ def validation_loss(policy: Policy, windows: WindowSource, config: TrainConfig, 
         torch.manual_seed(config.seed)
         for b in range(min(max_batches, len(windows) // size)):
             batch = {k: v.to(device) for k, v in windows.batch(order[b * size : (b + 1) * size]).items()}
-            losses.append(float(policy(batch)[0]))
+            losses.append(policy(batch)[0])
     policy.train(was_training)
-    return float(np.mean(losses))
+    return float(torch.stack(losses).mean()) if losses else float("nan")
 
 
 # Settings a resumed run may change: they do not alter what is trained.

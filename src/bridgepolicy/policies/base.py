@@ -123,8 +123,9 @@ class Policy(nn.Module):
     # -- what a head implements (normalised units) ----------------------------------------------
     def compute_loss(
         self, action: torch.Tensor, cond: torch.Tensor, obs: dict[str, torch.Tensor]
-    ) -> tuple[torch.Tensor, dict[str, float]]:
-        """action (B, H, Da), cond (B, Dc) -> (loss, metrics)."""
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """action (B, H, Da), cond (B, Dc) -> (loss, metrics). Metrics are detached 0-d tensors, not floats,
+        so that a step asks nothing of the device; the training loop reads them in bulk when it logs."""
         raise NotImplementedError
 
     def generate(
@@ -152,7 +153,7 @@ class Policy(nn.Module):
             }
         )
 
-    def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+    def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         obs = self._prepare_obs(batch, stacked=True)
         B = obs["state"].shape[0]
         c = self.config

@@ -65,13 +65,13 @@ class BridgePolicy(Policy):
         a_t = unidb.q_sample(action, z_obs, t, torch.randn_like(action), self.schedule)
         a0_hat = self.a_theta(a_t, z_obs, t, cond)
         l_db = F.l1_loss(a0_hat, action) if c.loss == "l1" else F.mse_loss(a0_hat, action)
-        metrics = {"loss_db": l_db.item()}
+        metrics = {"loss_db": l_db.detach()}
         loss = l_db
         if not self.aligner_frozen and c.alpha > 0:
             l_align = alignment_loss(action, z_obs, c.clip_tau)
             loss = loss + c.alpha * l_align
-            metrics["loss_align"] = l_align.item()
-        metrics["loss"] = loss.item()
+            metrics["loss_align"] = l_align.detach()
+        metrics["loss"] = loss.detach()
         return loss, metrics
 
     def generate(self, cond, obs, generator):

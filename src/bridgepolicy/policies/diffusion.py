@@ -48,7 +48,7 @@ class DiffusionPolicy(Policy):
         if target is None:
             target = self.noise_scheduler.get_velocity(action, noise, t)
         loss = F.mse_loss(pred, target)
-        return loss, {"loss": loss.item()}
+        return loss, {"loss": loss.detach()}
 
     def generate(self, cond, obs, generator):
         c = self.config

@@ -35,7 +35,7 @@ class FlowPolicy(Policy):
         loss = consistency_fm_loss(
             self._velocity(cond), action, torch.randn_like(action), t, c.delta, c.num_segments, c.alpha, c.target_grad
         )
-        return loss, {"loss": loss.item()}
+        return loss, {"loss": loss.detach()}
 
     def generate(self, cond, obs, generator):
         c = self.config

@@ -31,7 +31,7 @@ class RegressionPolicy(Policy):
     def compute_loss(self, action, cond, obs):
         pred = self._predict(cond)
         loss = F.l1_loss(pred, action) if self.config.loss == "l1" else F.mse_loss(pred, action)
-        return loss, {"loss": loss.item()}
+        return loss, {"loss": loss.detach()}
 
     def generate(self, cond, obs, generator):
         return self._predict(cond)
