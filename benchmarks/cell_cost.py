@@ -1,7 +1,7 @@
 """What one benchmark cell costs, end to end, on today's path and on candidate fast paths.
 
-    .venv/bin/python benchmarks/cell_cost.py [--cells dial-turn__BridgePolicy__seed0 dial-turn__DP3__seed0]
-        [--paths fp32 bf16] [--out docs/performance.md]
+    .venv/bin/python benchmarks/cell_cost.py [--cells dial-turn__BridgePolicy__seed0] [--paths fp32 bf16]
+        [--throughput-cells dial-turn__BridgePolicy__seed0 dial-turn__DP3__seed0] [--out docs/performance.md]
 
 Each cell is run by ``bridgepolicy bench --cell ID`` in a fresh process, into a scratch root, with the
 path's settings as a one-value ``--sweep`` (so the cell is the suite's cell with those settings and
@@ -41,9 +41,10 @@ def run_cells(cell_ids: list[str], root: Path, settings: dict[str, object], para
                "--cell", cell, *sweep]
         env = {**os.environ, "OMP_NUM_THREADS": str(settings.get("threads", 2))}
         proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        if not parallel:
+        if parallel:
+            procs.append((proc, cmd))
+        else:
             _wait(proc, cmd)
-        procs.append((proc, cmd))
     for proc, cmd in procs:
         _wait(proc, cmd)
     tag = "".join(f"__{k}={v}" for k, v in settings.items())
@@ -70,15 +71,19 @@ def cost_row(path: str, rec: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cells", nargs="+", default=["dial-turn__BridgePolicy__seed0", "dial-turn__DP3__seed0"])
+    ap.add_argument("--cells", nargs="+", default=["dial-turn__BridgePolicy__seed0"], help="cells timed on each path")
+    ap.add_argument("--throughput-cells", nargs="+", default=["dial-turn__BridgePolicy__seed0", "dial-turn__DP3__seed0"],
+                    help="cells run one after the other, then side by side")
     ap.add_argument("--paths", nargs="+", default=["fp32", "bf16"], choices=sorted(PATHS))
     ap.add_argument("--out", default="docs/performance.md")
     ap.add_argument("--no-throughput", action="store_true", help="skip the side-by-side comparison")
+    ap.add_argument("--root", help="scratch folder (default: a new temporary one); cells already done there "
+                    "are not run again, their result files keep their own timings")
     args = ap.parse_args()
     from bridgepolicy.bench import dataset_for, get_suite
 
-    root = Path(tempfile.mkdtemp(prefix="cell_cost_"))
-    tasks = sorted({c.split("__")[0] for c in args.cells})
+    root = Path(args.root) if args.root else Path(tempfile.mkdtemp(prefix="cell_cost_"))
+    tasks = sorted({c.split("__")[0] for c in args.cells + args.throughput_cells})
     for task in tasks:  # collected once, outside every timing
         dataset_for(get_suite("cpu8"), task, root / "data")
     rows = []
@@ -90,7 +95,9 @@ def main() -> None:
     lines = [
         SECTION,
         f"Made by `.venv/bin/python benchmarks/cell_cost.py --cells {' '.join(args.cells)} --paths "
-        f"{' '.join(args.paths)}`: each cell of `cpu8` (2000 steps, batch 64, 256 points, evaluations of 20 episodes "
+        f"{' '.join(args.paths)}"
+        + (" --no-throughput" if args.no_throughput else f" --throughput-cells {' '.join(args.throughput_cells)}")
+        + "`: each cell of `cpu8` (2000 steps, batch 64, 256 points, evaluations of 20 episodes "
         "at step 1000 and at the end) run by `bridgepolicy bench --cell` in a fresh process, the paths alternating. "
         "\"evaluation\" is everything in the cell but the training steps (two evaluations, checkpoints, start-up).",
         "",
@@ -101,15 +108,16 @@ def main() -> None:
     ]
     if not args.no_throughput:
         for sub in ("serial", "parallel"):  # the demonstrations collected above, not collected again
-            (root / sub).mkdir()
-            (root / sub / "data").symlink_to(root / "data")
+            (root / sub).mkdir(exist_ok=True)
+            if not (root / sub / "data").exists():
+                (root / sub / "data").symlink_to(root / "data")
         t0 = time.perf_counter()
-        run_cells(args.cells, root / "serial", {"precision": "fp32", "threads": 2})
+        run_cells(args.throughput_cells, root / "serial", {"precision": "fp32", "threads": 2})
         serial = time.perf_counter() - t0
         t0 = time.perf_counter()
-        run_cells(args.cells, root / "parallel", {"precision": "fp32", "threads": 1}, parallel=True)
+        run_cells(args.throughput_cells, root / "parallel", {"precision": "fp32", "threads": 1}, parallel=True)
         parallel = time.perf_counter() - t0
-        n = len(args.cells)
+        n = len(args.throughput_cells)
         lines += [f"The bench's throughput on this machine: the {n} cells one after the other with 2 torch threads "
                   f"each took {serial / 60:.1f} min ({3600 * n / serial:.1f} cells per hour); side by side with 1 "
                   f"thread each, {parallel / 60:.1f} min ({3600 * n / parallel:.1f} cells per hour, "
