@@ -29,7 +29,9 @@ def mlp(dims: list[int], layer_norm: bool = False, final_activation: bool = Fals
         if i < len(dims) - 2 or final_activation:
             if layer_norm:
                 layers.append(nn.LayerNorm(d_out))
-            layers.append(nn.ReLU())
+            # in place: neither Linear's nor LayerNorm's backward reads its output, so the same gradients
+            # with one activation tensor less to write and read (the per-point MLP is memory-bound)
+            layers.append(nn.ReLU(inplace=True))
     return nn.Sequential(*layers)
 
 
