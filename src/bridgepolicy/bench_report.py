@@ -215,8 +215,8 @@ def _protocol(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
         "",
         f"- demonstrations: {suite.episodes} successful expert episodes per task (seeds from 0), "
         f"{suite.n_points} points, shared by every method and seed;",
-        *([f"- demonstration fingerprints (`Demonstrations.fingerprint()`, the same in every cell that records "
-           f"one): " + ", ".join(f"{t} `{fp}`" for t, fp in fingerprints.items()) + ";"] if fingerprints else []),
+        *(["- demonstration fingerprints (`Demonstrations.fingerprint()`, the same in every cell that records "
+           "one): " + ", ".join(f"{t} `{fp}`" for t, fp in fingerprints.items()) + ";"] if fingerprints else []),
         f"- training: preset `{suite.preset}` with {json.dumps(suite.train)}; every method gets the same data, "
         "encoder, U-Net preset (Simple DP3 excepted), batch and steps;",
         f"- evaluation: {episodes}; **final** is the last checkpoint's success, "

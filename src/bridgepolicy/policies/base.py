@@ -280,7 +280,7 @@ class Policy(nn.Module):
             return pc
         if N > want:
             raise ValueError(
-                f"{POINT_CLOUD!r} has {N} points, more than the model's n_points={want}; "
+                f"{POINT_CLOUD!r} has {N} points, more than the model's n_points={want} (it takes N<={want}); "
                 f"downsample it (farthest-point sampling) to {want}"
             )
         if self.config.few_points == "error" or N == 0:

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from bridgepolicy.keys import ACTION, OBSERVATION_KEYS, POINT_CLOUD, STATE
+from bridgepolicy.keys import ACTION, OBSERVATION_KEYS, STATE
 from bridgepolicy.policies.base import Policy
 
 OPTIONAL_KEYS = ("seed", "id", "clip")
@@ -151,9 +151,6 @@ def parse(message: bytes | str, policy: Policy, max_message_bytes: int, max_batc
     B = len(obs[STATE])
     if not 1 <= B <= max_batch:
         raise ProtocolError(f"batch size {B} is outside 1..{max_batch}")
-    if obs[POINT_CLOUD].ndim == 4 and obs[POINT_CLOUD].shape[2] > policy.config.n_points:
-        raise ProtocolError(f"{POINT_CLOUD!r} has {obs[POINT_CLOUD].shape[2]} points, the policy takes "
-                            f"N<={policy.config.n_points}")
     try:
         policy.check_observation(obs, stacked=True)
     except (ValueError, TypeError, KeyError) as e:
