@@ -1,17 +1,21 @@
-"""What one benchmark cell costs, end to end, on today's path and on candidate fast paths.
+"""What benchmark cells cost, end to end, on the code before the fast path and on the fast path.
 
-    .venv/bin/python benchmarks/cell_cost.py [--cells dial-turn__BridgePolicy__seed0] [--paths fp32 bf16]
-        [--throughput-cells dial-turn__BridgePolicy__seed0 dial-turn__DP3__seed0] [--out docs/performance.md]
+    .venv/bin/python benchmarks/cell_cost.py [--cells dial-turn__BridgePolicy__seed0 dial-turn__DP3__seed0]
+        [--paths base fp32 fast-serial fast] [--baseline c815acc] [--root SCRATCH] [--out docs/performance.md]
 
-Each cell is run by ``bridgepolicy bench --cell ID`` in a fresh process, into a scratch root, with the
-path's settings as a one-value ``--sweep`` (so the cell is the suite's cell with those settings and
-nothing else changed); the demonstrations are collected once beforehand and shared. Paths alternate
-(A, B, A, B, ...) so that drift in the machine's speed hits both alike.
+Each path runs the same cells of cpu8 with ``bridgepolicy bench --suite cpu8 --cell ID ...`` in a fresh process
+(the path's settings as one-value ``--sweep``s, so a cell is the suite's cell with those settings and nothing
+else changed), into a scratch root; the demonstrations are collected once beforehand and shared.
 
-Then the bench's throughput on the whole machine: the same cells one after the other with 2 torch
-threads each, against two at a time side by side with 1 thread each, in cells per hour.
+- ``base``: the code at ``--baseline`` (checked out into the scratch root), in float32 on two threads, one cell
+  at a time: what cpu8's cells cost;
+- ``fp32``: this code on the same settings (the same numbers as ``base``, bit for bit);
+- ``fast-serial``: the fast path's numerics (``bench.FAST_PATH``) on two threads, one cell at a time;
+- ``fast``: the fast path as the bench runs it: one thread per cell, as many cells at once as cores.
 
-Writes the section "## A benchmark cell" of ``--out`` (the rest of the file is kept).
+The machine's minutes per cell are the wall time of the path's bench run over its number of cells: with cells
+side by side, each takes longer and two finish together. Writes the section "## A benchmark cell" of
+``--out`` (the rest of the file is kept).
 """
 
 from __future__ import annotations
@@ -19,110 +23,118 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-PATHS = {  # name -> the config values that make it (as --sweep KEY=VALUE)
-    "fp32": {"precision": "fp32"},
-    "bf16": {"precision": "bf16"},
+from bridgepolicy.bench import FAST_PATH
+
+BASELINE = "c815acc"  # the last commit before the fast path
+PATHS: dict[str, dict] = {  # name -> the config values that make it (as --sweep KEY=VALUE) and how it runs
+    "base": dict(settings={"precision": "fp32", "threads": 2}, jobs=1, baseline=True),
+    "fp32": dict(settings={"precision": "fp32", "threads": 2}, jobs=1),
+    "fast-serial": dict(settings={**FAST_PATH, "threads": 2}, jobs=1),
+    "fast": dict(settings=dict(FAST_PATH), jobs=os.cpu_count() // FAST_PATH["threads"]),
 }
 SECTION, NEXT = "## A benchmark cell\n", "\n## "
 
 
-def run_cells(cell_ids: list[str], root: Path, settings: dict[str, object], parallel: bool = False) -> list[dict]:
-    """Run cells of cpu8 with ``settings``, one after the other or all at once; their result records."""
+def checkout(rev: str, root: Path) -> Path:
+    """This repository's code at ``rev``, as a detached worktree under ``root``; its package folder."""
+    tree = root / f"code-{rev}"
+    if not tree.exists():
+        subprocess.run(["git", "worktree", "add", "--detach", str(tree), rev], check=True, capture_output=True)
+    return tree / "src"
+
+
+def run_path(name: str, cell_ids: list[str], root: Path, baseline: str) -> tuple[list[dict], float]:
+    """Run the cells on one path; their result records and the wall seconds of the whole bench run."""
+    path = PATHS[name]
+    settings = path["settings"]
     sweep = [arg for k, v in settings.items() for arg in ("--sweep", f"{k}={json.dumps(v) if not isinstance(v, str) else v}")]
-    procs, records = [], []
-    for cell in cell_ids:
-        cmd = [sys.executable, "-m", "bridgepolicy.cli", "bench", "--suite", "cpu8", "--root", str(root),
-               "--cell", cell, *sweep]
-        env = {**os.environ, "OMP_NUM_THREADS": str(settings.get("threads", 2))}
-        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        if parallel:
-            procs.append((proc, cmd))
-        else:
-            _wait(proc, cmd)
-    for proc, cmd in procs:
-        _wait(proc, cmd)
+    env = dict(os.environ)
+    if path.get("baseline"):
+        env["PYTHONPATH"] = str(checkout(baseline, root))
+    work = root / name
+    work.mkdir(exist_ok=True)
+    if not (work / "data").exists():  # the demonstrations collected once, not again
+        (work / "data").symlink_to(root / "data")
+    cmd = [sys.executable, "-m", "bridgepolicy.cli", "bench", "--suite", "cpu8", "--root", str(work),
+           *[a for c in cell_ids for a in ("--cell", c)], *sweep]
+    if not path.get("baseline"):
+        cmd += ["--jobs", str(path["jobs"])]
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    wall = time.perf_counter() - t0
+    if out.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stdout[-3000:]}")
     tag = "".join(f"__{k}={v}" for k, v in settings.items())
-    for cell in cell_ids:
-        records.append(json.loads((root / "results" / "cpu8" / f"{cell}{tag}.json").read_text()))
-    return records
+    records = [json.loads((work / "results" / "cpu8" / f"{c}{tag}.json").read_text()) for c in cell_ids]
+    return records, wall
 
 
-def _wait(proc: subprocess.Popen, cmd: list[str]) -> None:
-    out, _ = proc.communicate()
-    if proc.returncode:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{out[-3000:]}")
+def cost_row(name: str, records: list[dict], wall: float) -> str:
+    """A path's costs: cells at once, threads, training steps per second, evaluation episodes per minute,
+    the minutes of a cell and the machine's minutes per cell, and each cell's final success."""
+    def med(f):
+        return statistics.median(f(r) for r in records)
 
-
-def cost_row(path: str, rec: dict) -> str:
-    """One cell's costs: training steps per second, evaluation episodes per minute, cell minutes."""
-    steps, train_s = rec["config"]["steps"], rec["train_seconds"]
-    eval_s = rec["cell_seconds"] - train_s  # periodic and final evaluations, checkpoints, start-up
-    episodes = rec["config"]["eval"]["episodes"] * (1 + len(rec["evaluations"]))
-    return (f"| {rec['cell'].split('__')[0]} {rec['method']} | {path} | {steps / train_s:.2f} | "
-            f"{60 * episodes / eval_s:.1f} | {train_s / 60:.1f} | {eval_s / 60:.1f} | {rec['cell_seconds'] / 60:.1f} | "
-            f"{rec['final_success_rate']:.2f} |")
+    train_s = med(lambda r: r["train_seconds"])
+    eval_s = med(lambda r: r["cell_seconds"] - r["train_seconds"])  # two evaluations, checkpoints, start-up
+    episodes = records[0]["config"]["eval"]["episodes"] * (1 + len(records[0]["evaluations"]))
+    steps = records[0]["config"]["steps"]
+    at_once = PATHS[name]["jobs"]
+    finals = " / ".join(f"{r['final_success_rate']:.2f}" for r in records)
+    return (f"| {name} | {at_once} | {PATHS[name]['settings']['threads']} | {steps / train_s:.2f} | "
+            f"{60 * episodes / eval_s:.1f} | {train_s / 60:.1f} | {eval_s / 60:.1f} | {med(lambda r: r['cell_seconds']) / 60:.1f} | "
+            f"{wall / len(records) / 60:.2f} | {finals} |")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cells", nargs="+", default=["dial-turn__BridgePolicy__seed0"], help="cells timed on each path")
-    ap.add_argument("--throughput-cells", nargs="+", default=["dial-turn__BridgePolicy__seed0", "dial-turn__DP3__seed0"],
-                    help="cells run one after the other, then side by side")
-    ap.add_argument("--paths", nargs="+", default=["fp32", "bf16"], choices=sorted(PATHS))
+    ap.add_argument("--cells", nargs="+", default=["dial-turn__BridgePolicy__seed0", "dial-turn__DP3__seed0"],
+                    help="cells of cpu8 run on every path (as many as the cores, so that the fast path fills them)")
+    ap.add_argument("--paths", nargs="+", default=["base", "fast-serial", "fast"], choices=list(PATHS))
+    ap.add_argument("--baseline", default=BASELINE, help="the commit whose code the base path runs")
     ap.add_argument("--out", default="docs/performance.md")
-    ap.add_argument("--no-throughput", action="store_true", help="skip the side-by-side comparison")
     ap.add_argument("--root", help="scratch folder (default: a new temporary one); cells already done there "
-                    "are not run again, their result files keep their own timings")
+                    "are not run again, and their records keep their own timings")
     args = ap.parse_args()
     from bridgepolicy.bench import dataset_for, get_suite
 
     root = Path(args.root) if args.root else Path(tempfile.mkdtemp(prefix="cell_cost_"))
-    tasks = sorted({c.split("__")[0] for c in args.cells + args.throughput_cells})
-    for task in tasks:  # collected once, outside every timing
+    root.mkdir(parents=True, exist_ok=True)
+    for task in sorted({c.split("__")[0] for c in args.cells}):  # collected once, outside every timing
         dataset_for(get_suite("cpu8"), task, root / "data")
-    rows = []
-    for cell in args.cells:
-        for path in args.paths:  # alternating within each cell
-            rec = run_cells([cell], root, PATHS[path])[0]
-            rows.append(cost_row(path, rec))
-            print(rows[-1], flush=True)
+    rows, walls = [], {}
+    for name in args.paths:
+        records, walls[name] = run_path(name, args.cells, root, args.baseline)
+        rows.append(cost_row(name, records, walls[name]))
+        print(rows[-1], flush=True)
+    first, last = args.paths[0], args.paths[-1]
     lines = [
         SECTION,
         f"Made by `.venv/bin/python benchmarks/cell_cost.py --cells {' '.join(args.cells)} --paths "
-        f"{' '.join(args.paths)}"
-        + (" --no-throughput" if args.no_throughput else f" --throughput-cells {' '.join(args.throughput_cells)}")
-        + "`: each cell of `cpu8` (2000 steps, batch 64, 256 points, evaluations of 20 episodes "
-        "at step 1000 and at the end) run by `bridgepolicy bench --cell` in a fresh process, the paths alternating. "
-        "\"evaluation\" is everything in the cell but the training steps (two evaluations, checkpoints, start-up).",
+        f"{' '.join(args.paths)}`: the cells of `cpu8` (2000 steps, batch 64, 256 points, evaluations of 20 "
+        "episodes at step 1000 and at the end), each path's run by one `bridgepolicy bench` in a fresh process, one "
+        "path after the other. `base` is the code at commit " + args.baseline + " in float32 (what cpu8's cells "
+        "cost), `fast` the fast path as the bench runs it (see the script's docstring for the others). "
+        "\"evaluation\" is everything in a cell but its training steps (two evaluations, checkpoints, start-up); "
+        "\"machine min per cell\" is the wall time of the path's bench run over its cells; the other columns are "
+        "medians over the cells.",
         "",
-        "| cell | path | training steps/s | evaluation episodes/min | training min | evaluation min | cell min | final success |",
-        "|---|---|---|---|---|---|---|---|",
+        "| path | cells at once | threads per cell | training steps/s | evaluation episodes/min | training min | "
+        "evaluation min | cell min | machine min per cell | final success |",
+        "|---|---|---|---|---|---|---|---|---|---|",
         *rows,
         "",
+        f"`{last}` against `{first}`: {walls[first] / walls[last]:.2f}x the cells per hour.",
+        "",
     ]
-    if not args.no_throughput:
-        for sub in ("serial", "parallel"):  # the demonstrations collected above, not collected again
-            (root / sub).mkdir(exist_ok=True)
-            if not (root / sub / "data").exists():
-                (root / sub / "data").symlink_to(root / "data")
-        t0 = time.perf_counter()
-        run_cells(args.throughput_cells, root / "serial", {"precision": "fp32", "threads": 2})
-        serial = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        run_cells(args.throughput_cells, root / "parallel", {"precision": "fp32", "threads": 1}, parallel=True)
-        parallel = time.perf_counter() - t0
-        n = len(args.throughput_cells)
-        lines += [f"The bench's throughput on this machine: the {n} cells one after the other with 2 torch threads "
-                  f"each took {serial / 60:.1f} min ({3600 * n / serial:.1f} cells per hour); side by side with 1 "
-                  f"thread each, {parallel / 60:.1f} min ({3600 * n / parallel:.1f} cells per hour, "
-                  f"{serial / parallel:.2f}x).", ""]
-        print(lines[-2], flush=True)
+    print(lines[-2], flush=True)
     out = Path(args.out)
     text = out.read_text() if out.exists() else "# Performance\n"
     section = "\n".join(lines)

@@ -1,9 +1,11 @@
 """The benchmark runner and its report, on a seconds-long suite."""
 
 import json
+import re
 
 import numpy as np
 import pytest
+import torch
 
 from bridgepolicy.bench import SUITES, CellCosts, cells, get_suite, only, run_suite, shard
 from bridgepolicy.configs import parse_sweep
@@ -61,6 +63,7 @@ def test_each_suite_has_a_report_of_its_own():
     paths = {name: default_report_path(suite) for name, suite in SUITES.items() if name != "smoke"}
     assert paths["cpu8"].name == "results.md" and paths["curve"].name == "learning-curve.md"
     assert paths["curve-stick-pull"].name == "learning-curve-stick-pull.md"
+    assert paths["cpu8-fast"].name == "results-cpu8-fast.md"
     assert len(set(paths.values())) == len(paths)
 
 
@@ -119,6 +122,34 @@ def test_a_suite_runs_skips_finished_cells_and_reports(tmp_path, capsys):
         r = json.loads(f.read_text())
         row = next(line for line in text.splitlines() if line.startswith(f"| {r['method']} (final)"))
         assert f"| {r['final_success_rate']:.2f} (n=1) |" in row
+
+
+@pytest.mark.slow
+def test_cells_run_side_by_side_give_the_records_of_one_at_a_time_and_a_failed_cell_stops_no_other(tmp_path, capsys):
+    from safetensors.torch import load_file
+
+    side, alone = tmp_path / "side", tmp_path / "alone"
+    cell = "reach__BridgePolicy__seed0"
+    # two cells in two worker processes: the fp16 one is refused at once, the fp32 one runs to the end
+    assert main(["bench", "--suite", "smoke", "--root", str(side), "--cell", cell, "--sweep", "precision=fp32,fp16",
+                 "--jobs", "2"]) == 2
+    err = capsys.readouterr().err
+    assert re.search(r"error: bench smoke: 1 cell\(s\) failed(.|\n)*__precision=fp16:(.|\n)*precision must be one of", err)
+    assert [f.name for f in (side / "results" / "smoke").glob("*.json")] == [f"{cell}__precision=fp32.json"]
+    alone.mkdir()
+    (alone / "data").symlink_to(side / "data")  # the same demonstrations, not collected again
+    assert main(["bench", "--suite", "smoke", "--root", str(alone), "--cell", cell, "--sweep", "precision=fp32"]) == 0
+    recs = {}
+    for root, at_once in ((side, 2), (alone, 1)):
+        rec = json.loads((root / "results" / "smoke" / f"{cell}__precision=fp32.json").read_text())
+        assert rec["machine"]["cells_at_once"] == at_once and rec["machine"]["threads"] == rec["config"]["threads"]
+        recs[root] = rec
+        weights = load_file(root / "runs" / "smoke" / f"{cell}__precision=fp32" / "policy" / "model.safetensors")
+        recs[root]["weights"] = weights
+    a, b = recs[side], recs[alone]
+    assert a["final_success_rate"] == b["final_success_rate"] and a["evaluations"] == b["evaluations"]
+    assert a["weights"].keys() == b["weights"].keys()
+    assert all(torch.equal(a["weights"][k], b["weights"][k]) for k in a["weights"])  # bit for bit
 
 
 def test_results_from_two_machines_merge_into_one_report(tmp_path):

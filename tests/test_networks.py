@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from bridgepolicy.networks.aligner import AlignerConfig, SemanticAligner, alignment_loss, clip_loss
-from bridgepolicy.networks.encoders import ObservationEncoder, PointNetEncoder
+from bridgepolicy.networks.encoders import ObservationEncoder, PointNetEncoder, max_over_points
 from bridgepolicy.networks.unet import UNET_PRESETS, ConditionalUnet1D
 from bridgepolicy.policies import make_policy
 
@@ -45,6 +45,39 @@ def test_point_encoder_is_blind_to_order_and_duplicated_points():
     base = enc(pts)
     assert torch.allclose(enc(pts[:, torch.randperm(100)]), base, atol=1e-6)
     assert torch.allclose(enc(torch.cat([pts, pts[:, :37]], dim=1)), base, atol=1e-6)
+
+
+def test_pooling_before_the_last_relu_gives_the_values_and_gradients_of_pooling_after_it():
+    torch.manual_seed(0)
+    enc = PointNetEncoder(3, (16, 32), 8)
+    points = torch.randn(6, 50, 3)
+    points[0, 7] = points[0, 3]  # a point present twice ties for every channel's maximum
+
+    def grads(pool):
+        enc.zero_grad()
+        pool().square().sum().backward()
+        return [p.grad.clone() for p in enc.point_mlp.parameters()]
+
+    def after_relu():
+        return enc.point_mlp(points).amax(dim=-2)
+
+    def before_relu():
+        return max_over_points(enc.point_mlp, points)
+
+    assert torch.equal(before_relu(), after_relu())
+    # float32: amax, which shares a tie's gradient as pooling after the ReLU does, bit for bit
+    assert all(torch.equal(a, b) for a, b in zip(grads(before_relu), grads(after_relu)))
+    # a tie: float32 shares its gradient between the tied points, bf16 autocast (the fast path) gives it to one
+    x = torch.tensor([[[1.0, -1.0], [3.0, -2.0], [3.0, -3.0]]], requires_grad=True)  # 3 points, 2 channels
+    for autocast, expected in ((False, [[0, 0], [0.5, 0], [0.5, 0]]), (True, [[0, 0], [1, 0], [0, 0]])):
+        x.grad = None
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            pooled = max_over_points(torch.nn.Sequential(torch.nn.ReLU()), x)
+        assert pooled.tolist() == [[3.0, 0.0]]  # channel 2: every point negative, so no gradient
+        pooled.sum().backward()
+        assert x.grad[0].tolist() == expected
+    with pytest.raises(TypeError, match="ends in ReLU, got Linear last"):
+        max_over_points(torch.nn.Sequential(torch.nn.Linear(3, 4)), points)
 
 
 @pytest.mark.parametrize("fusion", ["cross_attention", "concat"])

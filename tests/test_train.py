@@ -295,18 +295,37 @@ def test_resuming_a_folder_trained_with_another_config_is_refused(demos, tmp_pat
     assert result.steps == 2
 
 
-@pytest.mark.parametrize("head", ["bridge", "diffusion", "flow"])
-def test_bf16_autocast_trains_close_to_fp32_and_keeps_float32_weights(demos, tmp_path, head):
+@pytest.mark.parametrize("head,precision", [("bridge", "bf16"), ("diffusion", "bf16"), ("flow", "bf16"),
+                                            ("bridge", "bf16-encoders"), ("diffusion", "bf16-encoders")])
+def test_bf16_autocast_trains_close_to_fp32_and_keeps_float32_weights(demos, tmp_path, head, precision):
     cfg = dict(steps=3, eval={"final": False}, log_every=1)
     fp32 = train(tiny(demos, tmp_path / "fp32", head, **cfg))
-    bf16 = train(tiny(demos, tmp_path / "bf16", head, precision="bf16", **cfg))
+    bf16 = train(tiny(demos, tmp_path / "bf16", head, precision=precision, fused_adamw=True, **cfg))
     first32, first16 = fp32.history[0]["loss"], bf16.history[0]["loss"]
     # same weights, batch and noise at step 1: only the arithmetic differs (bf16 keeps 8 bits of mantissa)
     assert first16 != first32 and first16 == pytest.approx(first32, rel=0.05)
     assert all(np.isfinite(h["loss"]) for h in bf16.history)
     assert {t.dtype for t in bf16.policy.state_dict().values() if t.is_floating_point()} == {torch.float32}
-    with pytest.raises(ValueError, match="precision must be 'fp32' or 'bf16', got 'fp16'"):
+    with pytest.raises(ValueError, match="precision must be one of 'fp32', 'bf16', 'bf16-encoders', got 'fp16'"):
         train(tiny(demos, tmp_path / "fp16", head, precision="fp16", **cfg))
+
+
+def test_bf16_encoders_runs_the_unet_in_float32_and_the_encoders_in_bf16():
+    from bridgepolicy.policies import make_policy
+
+    torch.manual_seed(0)
+    p = make_policy("bridge", unet="cpu", n_points=32)
+    seen = {}
+    modules = {"unet": p.unet, "encoder": p.encoder.point_encoder.point_mlp[0]}  # the per-point MLP's first Linear
+    for name, module in modules.items():
+        module.register_forward_hook(lambda m, i, out, name=name: seen.__setitem__(name, out.dtype))
+    cond = {"point_cloud": torch.randn(4, 2, 32, 3), "state": torch.randn(4, 2, 9)}
+    x, t = torch.randn(4, 8, 4), torch.zeros(4, dtype=torch.long)
+    for autocast_unet, unet_dtype in ((True, torch.bfloat16), (False, torch.float32)):
+        p.unet.autocast = autocast_unet
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            p.unet(x, t, p.encoder(cond["point_cloud"], cond["state"]))
+        assert seen == {"unet": unet_dtype, "encoder": torch.bfloat16}
 
 
 def test_a_run_folder_from_before_a_config_field_existed_resumes(demos, tmp_path):

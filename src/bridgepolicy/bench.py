@@ -17,15 +17,19 @@ import difflib
 import functools
 import importlib.metadata
 import json
+import multiprocessing
 import os
 import statistics
 import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from bridgepolicy.configs import set_dotted
+
+if TYPE_CHECKING:
+    from bridgepolicy.train import TrainConfig
 
 # A method is a head plus the overrides that make it the paper's baseline. Everything else is shared.
 METHODS: dict[str, dict[str, Any]] = {
@@ -55,31 +59,52 @@ class Suite:
 PAPER_COMPARISON = ("BridgePolicy", "DP3", "Simple DP3", "FlowPolicy")  # the heads of the paper's Table 1
 
 
-def _cpu_protocol(steps: int, eval_every: int) -> dict[str, Any]:
-    """cpu8's training overrides: batch 64, evaluations of 20 seeded episodes in 10 lockstep envs."""
-    return dict(steps=steps, batch_size=64, eval=dict(every_steps=eval_every, episodes=20, n_envs=10))
+# The fast path on a CPU (docs/performance.md): bf16 autocast but for the U-Net, AdamW's fused kernel, and one
+# thread per cell, so that the bench runs as many cells at once as there are cores. New suites train on it;
+# cpu8 and its learning curves were made in float32 on two threads, one cell at a time, and stay so.
+FAST_PATH: dict[str, Any] = dict(precision="bf16-encoders", fused_adamw=True, threads=1)
+
+
+def _cpu_protocol(steps: int, eval_every: int, fast: bool = True) -> dict[str, Any]:
+    """cpu8's training overrides: batch 64, evaluations of 20 seeded episodes in 10 lockstep envs; on the
+    fast path unless ``fast`` is False."""
+    return dict(steps=steps, batch_size=64, eval=dict(every_steps=eval_every, episodes=20, n_envs=10),
+                **(FAST_PATH if fast else {}))
 
 
 def _curve(name: str, task: str, steps: int, description: str) -> Suite:
-    """The cpu8 protocol on one task, one seed, evaluated every 500 steps: success against steps."""
+    """The cpu8 protocol (in float32, as cpu8) on one task, one seed, evaluated every 500 steps."""
     return Suite(name=name, tasks=(task,), methods=PAPER_COMPARISON, seeds=(0,), kind="curve",
-                 train=_cpu_protocol(steps, eval_every=500),
+                 train=_cpu_protocol(steps, eval_every=500, fast=False),
                  description=description)
+
+
+CPU8_TASKS = ("door-open", "dial-turn", "coffee-pull", "sweep-into", "assembly", "pick-place", "stick-pull",
+              "pick-place-wall")
 
 
 SUITES: dict[str, Suite] = {
     "cpu8": Suite(
         name="cpu8",
-        tasks=("door-open", "dial-turn", "coffee-pull", "sweep-into", "assembly", "pick-place", "stick-pull",
-               "pick-place-wall"),
+        tasks=CPU8_TASKS,
         methods=PAPER_COMPARISON,
         seeds=(0, 1, 2),
         # 2000 steps, not 1000: at 1000 FlowPolicy was still under-trained (docs/learning-curve.md)
-        train=_cpu_protocol(2000, eval_every=1000),
+        train=_cpu_protocol(2000, eval_every=1000, fast=False),
         description="Two tasks from each difficulty group at CPU scale: 2000 steps, batch 64, 256 points, "
                     "evaluated at step 1000 and at the end (20 episodes each).",
         budget_note="why 2000 steps, and the first 12 cells run at 1000: [learning-curve.md](learning-curve.md) "
                     "(`bridgepolicy bench --suite curve`)",
+    ),
+    "cpu8-fast": Suite(
+        name="cpu8-fast",
+        tasks=CPU8_TASKS,
+        methods=("BridgePolicy", "DP3"),
+        seeds=(0,),
+        train=_cpu_protocol(2000, eval_every=1000),
+        description="cpu8's seed-0 cells of BridgePolicy and DP3 on the fast path (bf16 autocast but for the "
+                    "U-Net, fused AdamW, one thread per cell, two cells at a time): the check that the fast "
+                    "path gives cpu8's results (`benchmarks/equivalence.py`).",
     ),
     "curve": _curve("curve", "dial-turn", 3000,
                     "The learning curve behind cpu8's budget: the cpu8 protocol on dial-turn, trained for "
@@ -194,14 +219,25 @@ def result_path(results_dir: Path, cell: Cell) -> Path:
     return results_dir / f"{cell.id}.json"
 
 
-def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_dir: Path) -> dict[str, Any]:
+def cell_config(suite: Suite, cell: Cell, data: Path | str = "", out: Path | str = "") -> "TrainConfig":
+    """The TrainConfig a cell trains with."""
+    from bridgepolicy.train import preset
+
+    return preset(suite.preset, dataset=str(data), out=str(out), progress=False, **cell_overrides(suite, cell))
+
+
+def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_dir: Path, at_once: int = 1
+             ) -> dict[str, Any]:
+    """Train and evaluate one cell and write its result file; ``at_once`` is how many cells share the
+    machine meanwhile (recorded: a cell's seconds depend on it)."""
+    import torch
+
     from bridgepolicy.data.dataset import load_dataset
-    from bridgepolicy.train import preset, train
+    from bridgepolicy.train import train
 
     t0 = time.perf_counter()
     data = dataset_for(suite, cell.task, data_dir)
-    overrides = cell_overrides(suite, cell)
-    config = preset(suite.preset, dataset=str(data), out=str(work_dir / cell.id), progress=False, **overrides)
+    config = cell_config(suite, cell, data, work_dir / cell.id)
     result = train(config, resume=True)
     summary = result.summary
     record = {
@@ -225,7 +261,7 @@ def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_d
         "final_eval_seconds": result.final_eval["seconds"] if result.final_eval else None,
         "versions": _versions(),
         "git_commit": _git_commit(),
-        "machine": {"cpus": os.cpu_count()},
+        "machine": {"cpus": os.cpu_count(), "threads": torch.get_num_threads(), "cells_at_once": at_once},
     }
     results_dir.mkdir(parents=True, exist_ok=True)
     tmp = results_dir / f".{cell.id}.json.tmp"
@@ -234,34 +270,83 @@ def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_d
     return record
 
 
+def default_jobs(suite: Suite, todo: list[Cell]) -> int:
+    """How many cells run at once by default: as many as the cores hold at the cells' ``threads`` (one at a
+    time for cells that take every core, as cpu8's do)."""
+    threads = min((cell_config(suite, c).threads for c in todo), default=0)
+    return max(1, (os.cpu_count() or 1) // threads) if threads else 1
+
+
 def run_suite(
     suite: Suite, results_dir: Path, data_dir: Path, work_dir: Path, shard_spec: str | None = None,
     sweep: dict[str, list[Any]] | None = None, limit: int | None = None, minutes: float | None = None,
-    cell_ids: list[str] | None = None,
+    cell_ids: list[str] | None = None, jobs: int | None = None,
 ) -> list[dict[str, Any]]:
-    """Run the suite's missing cells (this shard's share); returns the records made now.
+    """Run the suite's missing cells (this shard's share), ``jobs`` at a time (default ``default_jobs``);
+    returns the records made now.
 
     ``minutes`` bounds the run for a machine lent for a while: a cell starts only if, at the median time
     of the suite's cells done so far, it would end within that many minutes of the start (before any cell
     is done, a cell starts while time is left). Stopping between cells loses nothing."""
     chosen = shard(only(cells(suite, sweep), cell_ids), shard_spec)
     todo = [c for c in chosen if not result_path(results_dir, c).exists()]
+    todo = todo[:limit] if limit else todo
+    jobs = min(jobs or default_jobs(suite, todo), max(len(todo), 1))
+    if jobs < 1:
+        raise ValueError(f"jobs must be at least 1, got {jobs}")
     _git_commit()  # before the first cell: a commit made while the suite runs is not the code running
-    finished = load_results(results_dir)
-    t0, done = time.perf_counter(), []
-    for k, cell in enumerate(todo[:limit] if limit else todo):
-        if minutes is not None:
-            left = minutes * 60 - (time.perf_counter() - t0)
+    deadline = None if minutes is None else time.time() + minutes * 60
+    if jobs == 1:
+        return _run_cells(suite, list(enumerate(todo, 1)), len(todo), results_dir, data_dir, work_dir, deadline,
+                          minutes)
+    for task in dict.fromkeys(c.task for c in todo):  # collected here, not by two workers at once
+        dataset_for(suite, task, data_dir)
+    print(f"bench {suite.name}: {len(todo)} cells, {jobs} at a time", flush=True)
+    done, failures = [], []
+    job = functools.partial(_one_cell, suite, len(todo), results_dir, data_dir, work_dir, deadline, minutes, jobs)
+    # a fresh interpreter per worker (torch's thread pool is not fork-safe); each worker takes the next cell
+    # when it is free, so a slow cell does not hold the others up
+    with multiprocessing.get_context("spawn").Pool(jobs, maxtasksperchild=1) as pool:
+        for rec, error in pool.imap_unordered(job, list(enumerate(todo, 1)), chunksize=1):
+            done += [rec] if rec else []
+            failures += [error] if error else []
+    if failures:
+        raise RuntimeError(f"bench {suite.name}: {len(failures)} cell(s) failed; the others are saved and a rerun "
+                           "does the rest:\n" + "\n".join(failures))
+    return done
+
+
+def _one_cell(suite: Suite, total: int, results_dir: Path, data_dir: Path, work_dir: Path, deadline: float | None,
+              minutes: float | None, at_once: int, numbered: tuple[int, Cell]) -> tuple[dict | None, str | None]:
+    """A parallel worker's cell: its record (None if the time ran out first) and its error, if any."""
+    cell = numbered[1]
+    try:
+        done = _run_cells(suite, [numbered], total, results_dir, data_dir, work_dir, deadline, minutes, at_once)
+        return (done[0] if done else None), None
+    except Exception:
+        import traceback
+
+        return None, f"{cell.id}:\n{traceback.format_exc()}"
+
+
+def _run_cells(suite: Suite, numbered: list[tuple[int, Cell]], total: int, results_dir: Path, data_dir: Path,
+               work_dir: Path, deadline: float | None, minutes: float | None, at_once: int = 1) -> list[dict]:
+    """Run cells (numbered k of ``total``) one after the other until the deadline would be passed."""
+    finished, done = load_results(results_dir), []
+    for i, (k, cell) in enumerate(numbered):
+        if deadline is not None:
+            left = deadline - time.time()
             need = CellCosts.of(finished).median_cell_seconds or 0.0
             if need >= left:
-                n = len(todo) - k
-                print(f"bench {suite.name}: stopping with {n} cell{'s' * (n != 1)} to do: the next would take about "
-                      f"{need / 60:.1f} min and {max(left, 0) / 60:.1f} of the {minutes:g} min are left", flush=True)
+                n = len(numbered) - i
+                what = f"stopping with {n} cell{'s' * (n != 1)} to do" if at_once == 1 else f"skipping cell {k}/{total}"
+                print(f"bench {suite.name}: {what}: the next would take about {need / 60:.1f} min and "
+                      f"{max(left, 0) / 60:.1f} of the {minutes:g} min are left", flush=True)
                 break
-        print(f"bench {suite.name}: cell {k + 1}/{len(todo)} {cell.id}", flush=True)
-        rec = run_cell(suite, cell, results_dir, data_dir, work_dir)
-        print(f"  final {rec['final_success_rate']:.2f}  best5 {rec['best5_success_rate']:.2f}  "
-              f"{rec['cell_seconds']:.0f} s", flush=True)
+        print(f"bench {suite.name}: cell {k}/{total} {cell.id}", flush=True)
+        rec = run_cell(suite, cell, results_dir, data_dir, work_dir, at_once)
+        print(f"  {'' if at_once == 1 else f'cell {k}: '}final {rec['final_success_rate']:.2f}  "
+              f"best5 {rec['best5_success_rate']:.2f}  {rec['cell_seconds']:.0f} s", flush=True)
         done.append(rec)
         finished.append(rec)
     return done
@@ -306,6 +391,8 @@ class CellCosts:
     median_final_eval_seconds: float | None
     total_seconds: float
     cpus: list[str]
+    cells_at_once: int = 1  # the most the finished cells ran at once
+    precisions: list[str] = field(default_factory=lambda: ["fp32"])
 
     @classmethod
     def of(cls, records: list[dict[str, Any]]) -> "CellCosts":
@@ -321,11 +408,16 @@ class CellCosts:
             median_final_eval_seconds=statistics.median(evals) if evals else None,
             total_seconds=sum(r.get("cell_seconds", 0.0) for r in records),
             cpus=sorted({str(r.get("machine", {}).get("cpus")) for r in records}),
+            cells_at_once=max((r.get("machine", {}).get("cells_at_once", 1) for r in whole), default=1),
+            precisions=sorted({r["config"].get("precision", "fp32") for r in records if "config" in r}) or ["fp32"],
         )
 
     def hours_for(self, n_cells: int) -> float | None:
-        """The hours n more cells take at the median cell so far (None before any cell ran in one go)."""
-        return None if self.median_cell_seconds is None else n_cells * self.median_cell_seconds / 3600
+        """The hours n more cells take at the median cell so far, as many at once as then (None before any
+        cell ran in one go)."""
+        if self.median_cell_seconds is None:
+            return None
+        return n_cells * self.median_cell_seconds / self.cells_at_once / 3600
 
 
 def load_results(results_dir: Path) -> list[dict[str, Any]]:

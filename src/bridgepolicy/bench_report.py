@@ -104,10 +104,10 @@ def merged_results(suite: Suite, results_dirs: list[Path]) -> list[dict[str, Any
 
 
 def default_report_path(suite: Suite) -> Path:
-    """docs/results.md for a table; for a curve, docs/learning-curve.md (suite `curve`) or
-    docs/learning-curve-X.md (suite `curve-X`)."""
+    """docs/results.md for cpu8, docs/results-X.md for another table (suite X); for a curve,
+    docs/learning-curve.md (suite `curve`) or docs/learning-curve-X.md (suite `curve-X`)."""
     if suite.kind != "curve":
-        return Path("docs/results.md")
+        return Path("docs/results.md" if suite.name == "cpu8" else f"docs/results-{suite.name}.md")
     tag = suite.name.removeprefix("curve").lstrip("-")
     return Path(f"docs/learning-curve-{tag}.md" if tag else "docs/learning-curve.md")
 
@@ -151,6 +151,10 @@ def dataset_fingerprints(records: list[dict[str, Any]]) -> dict[str, str]:
     return {task: next(iter(by_fp)) for task, by_fp in sorted(seen.items())}
 
 
+PRECISION_WORDS = {"fp32": "float32", "bf16": "bf16 autocast", "bf16-encoders": "bf16 autocast but for the U-Net",
+                   "bf16-encoders, fp32": "mixed paths: float32 and bf16 autocast but for the U-Net"}
+
+
 def compute_cost(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
     """The protocol's line on what the cells cost (``bench.CellCosts``)."""
     cost = CellCosts.of(records)
@@ -159,8 +163,10 @@ def compute_cost(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
     per_step = ", ".join(f"{m} {cost.median_step_seconds[m]:.2f}" for m in suite.methods if m in cost.median_step_seconds)
     evals = cost.median_final_eval_seconds
     return [
-        f"- compute ({'/'.join(cost.cpus)} CPUs, float32): a median cell took {cost.median_cell_seconds / 60:.1f} min "
-        f"({cost.whole_cells} cells that ran in one go); median seconds per training step {per_step}"
+        f"- compute ({'/'.join(cost.cpus)} CPUs, {PRECISION_WORDS.get(', '.join(cost.precisions), ', '.join(cost.precisions))}"
+        f"{f', {cost.cells_at_once} cells at a time' if cost.cells_at_once > 1 else ''}): a median cell took "
+        f"{cost.median_cell_seconds / 60:.1f} min ({cost.whole_cells} cells that ran in one go); median seconds per "
+        f"training step {per_step}"
         + (f"; the final evaluation a median {evals:.0f} s" if evals else "")
         + f"; the {cost.cells} cells done took {cost.total_seconds / 3600:.1f} h in all;",
     ]

@@ -234,6 +234,8 @@ def _bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--limit", type=int, help="run at most this many cells now")
     p.add_argument("--minutes", type=float, help="start no cell that would end (at the median cell time so far) "
                    "more than this many minutes from now")
+    p.add_argument("--jobs", type=int, help="cells run at once, each in a process of its own (default: the cores "
+                   "over the cells' threads: one at a time for cpu8, two on two cores for the fast path's suites)")
     p.add_argument("--list", action="store_true", help="print where each cell stands (done, started, todo); run nothing")
 
 
@@ -250,7 +252,7 @@ def _bench(args: argparse.Namespace) -> int:
     results, runs = root / "results" / suite.name, root / "runs" / suite.name
     if args.list:
         return _bench_list(suite, suite_status(suite, results, runs, args.shard, sweep, args.cell))
-    run_suite(suite, results, root / "data", runs, args.shard, sweep, args.limit, args.minutes, args.cell)
+    run_suite(suite, results, root / "data", runs, args.shard, sweep, args.limit, args.minutes, args.cell, args.jobs)
     return 0
 
 

@@ -49,6 +49,9 @@ class EvalSettings:
     env: dict = field(default_factory=dict)  # MetaWorldConfig overrides (task and cloud come from the dataset)
 
 
+PRECISIONS = ("fp32", "bf16", "bf16-encoders")
+
+
 @dataclass
 class TrainConfig:
     dataset: str = ""
@@ -74,9 +77,13 @@ class TrainConfig:
     threads: int = 2  # torch intra-op threads per process (0: leave torch's default)
     device: str = "cpu"
     # "bf16": forward and loss under torch.autocast(bfloat16); weights, optimiser, EMA and evaluation stay
-    # float32. Faster where the hardware has bf16 matrix units (recent GPUs, AMX CPUs); "fp32" is the default
-    # and what the benchmarks use.
+    # float32. Faster where the hardware has bf16 matrix units (recent GPUs, AMX CPUs). "bf16-encoders": the
+    # same with the U-Net in float32 (the observation encoders, the aligner and the loss under autocast):
+    # the faster of the two on this project's CPU. "fp32" is the default and what cpu8 used.
     precision: str = "fp32"
+    # AdamW's fused kernel (torch.optim.AdamW(fused=True)): one pass over all weights instead of a loop over
+    # tensors, 3-4x cheaper on CPU; it rounds differently, so runs with and without it differ in the last bits.
+    fused_adamw: bool = False
     progress: bool = True
     eval: EvalSettings = field(default_factory=EvalSettings)
 
@@ -213,8 +220,8 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
     window source with ``len``, ``batch(indices)`` and ``normalizer_stats()``); returns the EMA policy."""
     from tqdm import tqdm
 
-    if config.precision not in ("fp32", "bf16"):
-        raise ValueError(f"precision must be 'fp32' or 'bf16', got {config.precision!r}")
+    if config.precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, got {config.precision!r}")
     if config.grad_clip < 0:
         raise ValueError(f"grad_clip must be 0 (off) or a positive gradient norm, got {config.grad_clip}")
     rank, world = _dist_setup()
@@ -248,7 +255,9 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
     total = config.epochs * steps_per_epoch if config.epochs else config.steps
     eval_every = config.eval.every_steps or config.eval.every_epochs * steps_per_epoch
 
-    opt = torch.optim.AdamW(policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay)
+    policy.unet.autocast = config.precision != "bf16-encoders"
+    opt = torch.optim.AdamW(policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay,
+                            **({"fused": True} if config.fused_adamw else {}))
     from diffusers.optimization import get_scheduler
     from diffusers.training_utils import EMAModel
 
@@ -280,7 +289,7 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
         batch = {k: v.to(device) for k, v in dataset.batch(epoch_order[pos]).items()}
         torch.manual_seed(_noise_seed(config.seed, rank, step))  # the heads' t and noise for this step
         policy.on_train_step(step, total)
-        metrics = training_step(model, batch, opt, config.precision == "bf16", config.grad_clip)
+        metrics = training_step(model, batch, opt, config.precision != "fp32", config.grad_clip)
         sched.step()
         if config.ema:
             ema.step(policy.parameters())

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from bridgepolicy.networks.encoders import mlp
+from bridgepolicy.networks.encoders import max_over_points, mlp
 
 FUSIONS = ("cross_attention", "concat")
 
@@ -62,7 +62,7 @@ class SemanticAligner(nn.Module):
         B = state.shape[0]
         H, Da = self.horizon, self.action_dim
         z_s = self.state_mlp(state.reshape(B, -1)).reshape(B, self.L, Da)
-        pooled = self.point_mlp(point_cloud).amax(dim=-2)  # (B, To, hidden)
+        pooled = max_over_points(self.point_mlp, point_cloud)  # (B, To, hidden)
         z_pc = self.point_proj(pooled.reshape(B, -1)).reshape(B, H, Da)
         if self.config.fusion == "concat":
             return self.fuse(torch.cat([z_pc.reshape(B, -1), z_s.reshape(B, -1)], -1)).reshape(B, H, Da)

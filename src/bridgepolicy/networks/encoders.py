@@ -35,6 +35,27 @@ def mlp(dims: list[int], layer_norm: bool = False, final_activation: bool = Fals
     return nn.Sequential(*layers)
 
 
+def max_over_points(point_mlp: nn.Sequential, points: torch.Tensor) -> torch.Tensor:
+    """Max over the point axis (-2) of ``point_mlp(points)``, for a per-point MLP that ends in ReLU.
+
+    The same values as pooling the MLP's output, computed more cheaply: ReLU commutes with max, so it runs
+    on the pooled (clouds x channels) tensor instead of the (clouds x points x channels) one, and its
+    gradient is the same (a channel whose maximum is not positive passes none either way). In float32 the
+    pool is ``amax``, whose backward shares a tied maximum's gradient between the tied points; under bf16
+    autocast (the fast path) it is ``max``, whose backward gives it to one of them and skips the equality
+    mask, the tie count and the division over the whole tensor (about 15% of a training step of the `cpu`
+    preset). The gradients differ only where points tie for a channel's maximum: rare in float32, common in
+    bfloat16, whose 8-bit mantissa rounds many points' features to the same value."""
+    *body, last = point_mlp
+    if not isinstance(last, nn.ReLU):
+        raise TypeError(f"max_over_points needs a per-point MLP that ends in ReLU, got {type(last).__name__} last")
+    h = points
+    for layer in body:
+        h = layer(h)
+    pooled = h.max(dim=-2).values if torch.is_autocast_enabled(h.device.type) else h.amax(dim=-2)
+    return torch.relu(pooled)
+
+
 class PointNetEncoder(nn.Module):
     """DP3's encoder: per point Linear -> LayerNorm -> ReLU through ``hidden``, max over points,
     then Linear -> LayerNorm to ``out_dim``. Max-pooling makes it blind to duplicated points."""
@@ -46,7 +67,7 @@ class PointNetEncoder(nn.Module):
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         # points: (B, N, C) -> (B, out_dim)
-        return self.projection(self.point_mlp(points).amax(dim=-2))
+        return self.projection(max_over_points(self.point_mlp, points))
 
 
 class ObservationEncoder(nn.Module):

@@ -81,6 +81,11 @@ class ConditionalResidualBlock1D(nn.Module):
 
 
 class ConditionalUnet1D(nn.Module):
+    # False: the U-Net runs in float32 inside a bfloat16 autocast region (training precision
+    # "bf16-encoders"). On this project's CPU, oneDNN's bf16 Conv1d backward at an action chunk's short
+    # lengths was slower than float32's (docs/performance.md, "Lower precision").
+    autocast: bool = True
+
     def __init__(
         self, action_dim: int, global_cond_dim: int, config: UNetConfig | None = None, input_dim: int | None = None
     ):
@@ -121,6 +126,12 @@ class ConditionalUnet1D(nn.Module):
 
     def forward(self, x: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
         # x: (B, H, input_dim) -> (B, input_dim, H); returns (B, H, action_dim)
+        if not self.autocast and torch.is_autocast_enabled(x.device.type):
+            with torch.autocast(x.device.type, enabled=False):
+                return self._forward(x.float(), timestep, global_cond.float())
+        return self._forward(x, timestep, global_cond)
+
+    def _forward(self, x: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
         H = x.shape[1]
         if H % (2**self.n_downsamples):
             raise ValueError(
