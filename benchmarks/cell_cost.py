@@ -59,7 +59,7 @@ def run_path(name: str, cell_ids: list[str], root: Path, baseline: str) -> tuple
     if path.get("baseline"):
         env["PYTHONPATH"] = str(checkout(baseline, root))
     work = root / name
-    work.mkdir(exist_ok=True)
+    work.mkdir(parents=True, exist_ok=True)
     if not (work / "data").exists():  # the demonstrations collected once, not again
         (work / "data").symlink_to(root / "data")
     cmd = [sys.executable, "-m", "bridgepolicy.cli", "bench", "--suite", "cpu8", "--root", str(work),
