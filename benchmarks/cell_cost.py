@@ -32,6 +32,9 @@ from pathlib import Path
 
 from bridgepolicy.bench import FAST_PATH
 
+sys.path.insert(0, str(Path(__file__).parent))
+from doc_sections import replace_section  # noqa: E402
+
 BASELINE = "c815acc"  # the last commit before the fast path
 PATHS: dict[str, dict] = {  # name -> the config values that make it (as --sweep KEY=VALUE) and how it runs
     "base": dict(settings={"precision": "fp32", "threads": 2}, jobs=1, baseline=True),
@@ -39,7 +42,7 @@ PATHS: dict[str, dict] = {  # name -> the config values that make it (as --sweep
     "fast-serial": dict(settings={**FAST_PATH, "threads": 2}, jobs=1),
     "fast": dict(settings=dict(FAST_PATH), jobs=os.cpu_count() // FAST_PATH["threads"]),
 }
-SECTION, NEXT = "## A benchmark cell\n", "\n## "
+SECTION = "## A benchmark cell"
 
 
 def checkout(rev: str, root: Path) -> Path:
@@ -73,6 +76,8 @@ def run_path(name: str, cell_ids: list[str], root: Path, baseline: str) -> tuple
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stdout[-3000:]}")
     tag = "".join(f"__{k}={v}" for k, v in settings.items())
     records = [json.loads((work / "results" / "cpu8" / f"{c}{tag}.json").read_text()) for c in cell_ids]
+    if all("started_at" in r for r in records):  # the cells' own span: right also when they ran before
+        wall = max(r["finished_at"] for r in records) - min(r["started_at"] for r in records)
     return records, wall
 
 
@@ -116,7 +121,6 @@ def main() -> None:
         print(rows[-1], flush=True)
     first, last = args.paths[0], args.paths[-1]
     lines = [
-        SECTION,
         f"Made by `.venv/bin/python benchmarks/cell_cost.py --cells {' '.join(args.cells)} --paths "
         f"{' '.join(args.paths)}`: the cells of `cpu8` (2000 steps, batch 64, 256 points, evaluations of 20 "
         "episodes at step 1000 and at the end), each path's run by one `bridgepolicy bench` in a fresh process, one "
@@ -135,16 +139,7 @@ def main() -> None:
         "",
     ]
     print(lines[-2], flush=True)
-    out = Path(args.out)
-    text = out.read_text() if out.exists() else "# Performance\n"
-    section = "\n".join(lines)
-    if SECTION in text:
-        start = text.index(SECTION)
-        end = text.find(NEXT, start + len(SECTION))
-        text = text[:start] + section + (text[end:] if end >= 0 else "")
-    else:
-        text = text.rstrip() + "\n\n" + section
-    out.write_text(text)
+    out = replace_section(args.out, SECTION, "\n".join(lines))
     print(f"wrote {out}")
 
 

@@ -1,6 +1,7 @@
 """A real camera's frames to the policy's input: a synthetic scene with known geometry."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -119,12 +120,21 @@ def test_the_simulators_own_camera_gives_the_simulators_cloud():
 def test_calibration_files_in_yaml_and_json(tmp_path):
     inv = np.linalg.inv(CAM_TO_BASE)
     (tmp_path / "c.yaml").write_text(yaml.safe_dump(dict(
-        fx=F, fy=F, cx=CX, cy=CY, base_to_cam=inv.tolist(), depth_scale=0.001, serial="ZED2i-123")))
-    (tmp_path / "c.json").write_text(json.dumps(dict(intrinsics=K, cam_to_base=CAM_TO_BASE.tolist(), n_points=64)))
+        fx=F, fy=F, cx=CX, cy=CY, base_to_cam=inv.tolist(), depth_scale=0.001, serial="ZED2i-123",
+        crop_low=[0.0, -0.5, 0.01], crop_high=[1.0, 0.5, 0.5])))
+    (tmp_path / "c.json").write_text(json.dumps(dict(intrinsics=K, cam_to_base=CAM_TO_BASE.tolist(), n_points=64,
+                                                     crop_low=[0.0, -0.5, 0.01], crop_high=[1.0, 0.5, 0.5])))
     y, j = load_calibration(tmp_path / "c.yaml"), load_calibration(tmp_path / "c.json")
     np.testing.assert_allclose(y.T, CAM_TO_BASE, atol=1e-12)
     np.testing.assert_allclose(y.K, j.K)
     assert y.extra == {"serial": "ZED2i-123"} and j.n_points == 64
+    (tmp_path / "bad.yaml").write_text("fx: 1\ncy: [1, 2\n")
+    with pytest.raises(ValueError, match=r"bad.yaml is not valid YAML at line 3, column 1"):
+        load_calibration(tmp_path / "bad.yaml")
+    (tmp_path / "bad.json").write_text('{"fx": 1,}')
+    with pytest.raises(ValueError, match=r"bad.json is not valid JSON: Expecting property name enclosed in double "
+                                         r"quotes at line 1, column 10"):
+        load_calibration(tmp_path / "bad.json")
 
 
 @pytest.mark.parametrize(
@@ -209,3 +219,27 @@ def test_the_calibration_example_in_the_docs_loads():
     c = calibration_from_dict(example)
     assert c.n_points == 2048 and c.extra == {"serial": "ZED2i-12345"}
     assert abs(np.linalg.det(c.T[:3, :3]) - 1) < 1e-4
+
+
+def test_a_frame_with_no_valid_depth_says_so_instead_of_blaming_the_crop_box():
+    camera = DepthCamera(calib())
+    H, W = 48, 64
+    for depth, reason in ((np.zeros((H, W), np.uint16), f"of {H * W} pixels, {H * W} are 0 (no return)"),
+                          (np.full((H, W), np.nan), f"{H * W} are NaN or inf"),
+                          (np.full((H, W), -1.0), f"{H * W} are negative"),
+                          (np.full((H, W), 9000, np.uint16), "lie outside depth_range [0.05, 5] m (the readings span 9 "
+                                                             "to 9 m: is depth_scale / points_scale right?)")):
+        with pytest.raises(ValueError, match=re.escape(reason)):
+            camera.cloud(depth=depth)
+
+
+def test_a_calibration_without_a_crop_box_or_with_integer_depth_and_no_scale_is_refused():
+    base = dict(intrinsics=K, cam_to_base=CAM_TO_BASE.tolist(), crop_low=[0.0, -0.5, -0.01], crop_high=[1.0, 0.5, 0.5])
+    for key in ("crop_low", "crop_high"):
+        with pytest.raises(ValueError, match=f"missing '{key}': the workspace box in the robot's base frame"):
+            calibration_from_dict({k: v for k, v in base.items() if k != key})
+    camera = DepthCamera(calibration_from_dict({**base, "n_points": 64}))  # no depth_scale
+    depth, _ = scene_depth()
+    with pytest.raises(ValueError, match="a uint16 depth image needs depth_scale in the calibration"):
+        camera.cloud(depth=depth)
+    assert camera.cloud(depth=depth.astype(np.float64) / 1000).shape == (64, 3)  # float depth: metres

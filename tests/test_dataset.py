@@ -1,6 +1,7 @@
 """Datasets: collecting experts, the zarr layout of DP3, training windows, and broken stores."""
 
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -97,7 +98,10 @@ def test_episode_split_and_normalizer_stats_use_the_split_only(tmp_path):
     demos = load_dataset(path)
     rows = np.concatenate([np.arange(demos.episode_slice(e).start, demos.episode_slice(e).stop) for e in train])
     assert np.array_equal(stats["action"], demos.data["action"][rows])
-    assert stats["observation.point_cloud"].shape == (2, 3)
+    # the clouds: their exact min and max per channel, then their points (few here: all of them)
+    points = demos.data["point_cloud"][rows].reshape(-1, 3)
+    assert np.array_equal(stats["observation.point_cloud"][:2], [points.min(0), points.max(0)])
+    assert np.array_equal(stats["observation.point_cloud"][2:], points)
     with pytest.raises(ValueError, match="val_ratio"):
         split_episodes(4, val_ratio=1.0)
 
@@ -200,3 +204,81 @@ def test_collect_and_show_commands(tmp_path, capsys):
     assert main(["collect", "--task", "reech", "--episodes", "1", "--out", str(tmp_path / "x.zarr")]) == 2
     assert "did you mean reach" in capsys.readouterr().err
     assert main(["show", str(tmp_path / "missing.zarr")]) == 2
+
+
+def test_a_chunk_missing_from_the_store_is_refused_naming_it_and_nothing_trains_on_zeros(tmp_path, capsys):
+    path = write_dataset(tmp_path / "d.zarr", toy_episodes(lengths=(150, 60)))
+    (path / "data" / "action" / "1.0").unlink()  # an interrupted copy
+    with pytest.raises(DatasetError, match=r"data/action is missing 1 of its 3 chunks \(1.0\); they would read as zeros"):
+        load_dataset(path)
+    code = main(["train", "--dataset", str(path), "--out", str(tmp_path / "run"), "--steps", "2", "--no-eval"])
+    assert code == 2 and "data/action is missing 1 of its 3 chunks" in capsys.readouterr().err
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_float_episode_ends_are_read_if_whole_and_refused_if_not(tmp_path):
+    path = write_dataset(tmp_path / "d.zarr", toy_episodes())
+    root = zarr.open_group(path, mode="r+")
+    root.create_array("meta/episode_ends", data=np.array([5.0, 8.0]), overwrite=True)
+    with pytest.warns(UserWarning, match="meta/episode_ends is stored as float64; read as integers"):
+        assert load_dataset(path).episode_ends.tolist() == [5, 8]
+    root.create_array("meta/episode_ends", data=np.array([5.5, 8.0]), overwrite=True)
+    with pytest.raises(DatasetError, match=r"meta/episode_ends must hold whole step counts, got \[5.5, 8.0\]"):
+        load_dataset(path)
+
+
+def test_string_valued_arrays_are_refused(tmp_path):
+    path = write_dataset(tmp_path / "d.zarr", toy_episodes())
+    root = zarr.open_group(path, mode="r+")
+    root.create_array("data/action", data=np.array([["a"] * 4] * 8, dtype="<U1"), overwrite=True)
+    with pytest.raises(DatasetError, match="data/action holds <U1 values; a dataset holds numbers"):
+        load_dataset(path)
+
+
+def test_one_extreme_value_that_sets_the_normalizer_range_is_named():
+    from bridgepolicy.normalize import MinMaxNormalizer
+
+    rng = np.random.default_rng(0)
+    state = rng.uniform(-1, 1, (5000, 3)).astype(np.float32)
+    state[1234, 2] = 1e4  # a glitch
+    norm = MinMaxNormalizer({"state": 3})
+    with pytest.warns(UserWarning, match=r"'state' channel 2 spans \[-0.99.*, 10000\] but 99.8% of its values lie in"):
+        norm.fit({"state": torch.from_numpy(state)})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        norm.fit({"state": torch.from_numpy(state[:1234])})  # without it: no warning
+
+
+def test_overwrite_replaces_only_a_dataset_this_library_wrote(tmp_path, capsys):
+    mine = tmp_path / "my_files"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("three years")
+    source = write_dataset(tmp_path / "source.zarr", toy_episodes())
+    for args in (["collect", "--task", "reach", "--episodes", "1", "--out", str(mine), "--overwrite"],
+                 ["convert", "dp3", str(source), "--out", str(mine), "--overwrite"]):
+        assert main(args) == 2
+        assert f"{mine} is a folder that this library did not write as a dataset" in capsys.readouterr().err
+    assert (mine / "thesis.tex").read_text() == "three years"
+    a_file = tmp_path / "notes.zarr"
+    a_file.write_text("not a store")
+    with pytest.raises(FileExistsError, match="is a file that this library did not write as a dataset"):
+        write_dataset(a_file, toy_episodes(), overwrite=True)
+    ours = write_dataset(tmp_path / "ours.zarr", toy_episodes())
+    write_dataset(ours, toy_episodes(lengths=(4,)), overwrite=True)  # ours: replaced
+    assert load_dataset(ours).episode_ends.tolist() == [4]
+
+
+def test_an_out_that_cannot_be_written_is_found_before_collecting(tmp_path, capsys):
+    (tmp_path / "a_file").write_text("")
+    out = tmp_path / "a_file" / "d.zarr"
+    assert main(["collect", "--task", "reach", "--episodes", "1", "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == (f"bridgepolicy collect: error: cannot write {out}: {tmp_path / 'a_file'} "
+                                              "is a file, not a folder")
+
+
+def test_metadata_that_is_not_json_is_named(tmp_path):
+    path = write_dataset(tmp_path / "d.zarr", toy_episodes())
+    (path / "data" / "action" / ".zarray").write_text('{"shape": [8, 4],,}')
+    with pytest.raises(DatasetError, match=r"d.zarr/data/action/.zarray is not valid JSON \(.*\): the store's "
+                                           "metadata is damaged"):
+        load_dataset(path)

@@ -184,6 +184,37 @@ def test_a_rejected_frame_is_not_kept_and_a_new_batch_size_needs_reset(batch):
         p.select_action({k: v[:2] for k, v in good.items()})
 
 
+@pytest.mark.parametrize("head", HEADS)
+def test_an_input_far_outside_the_training_range_is_refused_naming_it(head, batch):
+    p = small_policy(head).eval()
+    obs = {k: v.clone() for k, v in obs_of(batch).items()}
+    obs["observation.state"][2, 1, 5] = 1e20  # a sensor glitch, finite
+    with pytest.raises(ValueError, match=r"'observation.state' channel 5 is 1e\+20, far outside the training range "
+                                         r"\[-?\d"):
+        p.predict_action_chunk(obs)
+    obs = {k: v.clone() for k, v in obs_of(batch).items()}
+    obs["observation.point_cloud"][0, 0, 7] = torch.tensor([0.0, -3e4, 0.0])
+    with pytest.raises(ValueError, match=r"'observation.point_cloud' channel 1 is -30000, far outside"):
+        p.select_action(obs)
+    # out of range by less than the limit: used as it is
+    obs = {k: v.clone() for k, v in obs_of(batch).items()}
+    state_max = p.normalizer.state_max.clone()
+    obs["observation.state"][0, 1] = state_max * 2 - p.normalizer.state_min  # one training range past the top
+    assert torch.isfinite(p.predict_action_chunk(obs)).all()
+
+
+def test_a_policy_never_returns_nan_actions(batch):
+    from bridgepolicy.policies import NonFiniteActionError
+
+    p = small_policy("regression", input_limit=0).eval()  # the input check off: the output check still holds
+    with torch.no_grad():
+        p.unet.final_conv[1].bias[2] = float("nan")  # damaged weights
+    with pytest.raises(NonFiniteActionError, match=r"produced 32 NaN or inf action values from finite inputs"):
+        p.predict_action_chunk(obs_of(batch))
+    with pytest.raises(ValueError, match="input_limit must be >= 0, got -1.0"):
+        make_config("bridge", input_limit=-1.0)
+
+
 def test_numpy_observations_are_accepted(batch):
     p = small_policy("regression").eval()
     obs = {k: v.numpy().astype(np.float64) for k, v in obs_of(batch).items()}

@@ -153,6 +153,25 @@ def test_the_client_raises_the_servers_error(server):
                           "observation.point_cloud": np.zeros((2, 64, 3), np.float32)})
 
 
+def test_a_sensor_glitch_gets_an_error_reply_naming_it_and_never_an_action(server):
+    obs = _obs(seed=3)
+    obs["observation.state"][1, 4] = 1e20
+    with PolicyClient(_url(server)) as client:
+        with pytest.raises(ServerError, match=r"'observation.state' channel 4 is 1e\+20, far outside the training range"):
+            client.infer(obs, seed=0)
+        assert client.infer(_obs(seed=3), seed=0)["action"].shape == (8, 4)  # and it keeps serving
+
+
+def test_a_chunk_with_nan_is_never_sent():
+    from bridgepolicy.serving.protocol import Request, action_reply
+
+    chunk = np.zeros((1, 8, 4), np.float32)
+    chunk[0, 2, 1] = np.nan
+    request = Request(obs={}, seed=None, clip=True, batched=False, id=1, command=None)
+    with pytest.raises(ValueError, match="1 NaN or inf action values; no action is sent"):
+        action_reply(chunk, request, np.full(4, -1.0), np.full(4, 1.0), {})
+
+
 def test_act_keeps_a_history_and_asks_for_a_chunk_every_n_action_steps(server, checkpoint):
     rng = np.random.default_rng(5)
     frames = [(rng.standard_normal(9).astype(np.float32), rng.standard_normal((64, 3)).astype(np.float32))

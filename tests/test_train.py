@@ -12,6 +12,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from bridgepolicy.cli import main
 from bridgepolicy.data.collect import CollectConfig, collect
 from bridgepolicy.data.dataset import load_dataset, write_dataset
 from bridgepolicy.envs.metaworld import MetaWorldConfig
@@ -130,6 +131,58 @@ def test_a_killed_run_resumes_to_the_same_weights_as_an_uninterrupted_one(demos,
     b = load_file(str(tmp_path / "killed" / "policy" / "model.safetensors"))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert [h["loss"] for h in resumed.history] == [h["loss"] for h in full.history]
+
+
+def test_a_resume_survives_a_damaged_latest_pointer_and_its_logs_end_where_its_checkpoint_ends(
+        demos, tmp_path, monkeypatch):
+    cfg = dict(steps=6, eval={"final": False}, log_every=1)
+    full = train(tiny(demos, tmp_path / "full", **cfg))
+    original = BridgePolicy.on_train_step
+
+    def killed_after_step_3(self, step, total):
+        if step == 3:
+            raise KeyboardInterrupt
+        return original(self, step, total)
+
+    monkeypatch.setattr(BridgePolicy, "on_train_step", killed_after_step_3)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny(demos, tmp_path / "killed", **cfg))
+    monkeypatch.setattr(BridgePolicy, "on_train_step", original)
+    logged = [json.loads(line)["step"] for line in (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()]
+    assert logged == [1, 2, 3]  # step 3 was logged, but the last checkpoint is step 2's
+    (tmp_path / "killed" / "checkpoints" / "latest").write_text("step_9999999\n")  # damaged
+    with pytest.warns(UserWarning, match="names 'step_9999999': resuming from the newest complete checkpoint, "
+                                         "step_0000002"):
+        resumed = train(tiny(demos, tmp_path / "killed", **cfg), resume=True)
+    assert [h["loss"] for h in resumed.history] == [h["loss"] for h in full.history]
+    logged = [json.loads(line)["step"] for line in (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()]
+    assert logged == [1, 2, 3, 4, 5, 6]  # no step twice
+    (tmp_path / "killed" / "checkpoints" / "latest").unlink()  # missing
+    with pytest.warns(UserWarning, match="is missing or unreadable: resuming from .* step_0000006"):
+        assert train(tiny(demos, tmp_path / "killed", **cfg), resume=True).steps == 6
+
+
+def test_a_new_run_refuses_a_folder_that_holds_another_unless_told_to_replace_it(demos, tmp_path):
+    train(tiny(demos, tmp_path, steps=4, eval={"final": False}))
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match=r"holds another run \(checkpoints up to step_0000004\); continue it "
+                                              r"with resume=True \(--resume\) or replace it"):
+        train(tiny(demos, tmp_path, steps=2, eval={"final": False}))
+    assert latest_checkpoint(tmp_path).name == "step_0000004"  # nothing was pruned
+    train(tiny(demos, tmp_path, steps=2, eval={"final": False}), overwrite=True)
+    assert [p.name for p in sorted((tmp_path / "checkpoints").glob("step_*"))] == ["step_0000002"]
+    assert (tmp_path / "notes.txt").read_text() == "mine"  # what the library did not write stays
+    code = main(["train", "--dataset", str(demos), "--out", str(tmp_path), "--steps", "2", "--no-eval"])
+    assert code == 2
+
+
+def test_a_resume_from_a_damaged_state_file_is_refused_naming_it(demos, tmp_path):
+    train(tiny(demos, tmp_path, steps=4, eval={"final": False}))
+    state = tmp_path / "checkpoints" / "step_0000004" / "training_state.pt"
+    state.write_bytes(state.read_bytes()[:1000])  # cut off by a full disk
+    with pytest.raises(ValueError, match=r"step_0000004/training_state.pt cannot be read .*; delete .*step_0000004 "
+                                         "to resume from the checkpoint before it"):
+        train(tiny(demos, tmp_path, steps=4, eval={"final": False}), resume=True)
 
 
 def test_a_failure_while_saving_leaves_the_previous_checkpoint_loadable(demos, tmp_path, monkeypatch):
@@ -270,6 +323,31 @@ def test_the_run_job_writes_a_report_with_curve_success_and_rollouts(tmp_path, c
     again = json.loads((tmp_path / "summary.json").read_text())
     assert again["steps"] == 4 and again["steps_this_run"] == 0
     assert (tmp_path / "reach.zarr").stat().st_mtime_ns == data_mtime
+
+
+def test_evaluation_renders_only_the_frames_the_policy_reads_and_acts_the_same(demos, tmp_path, monkeypatch):
+    import bridgepolicy.envs.metaworld as mw
+
+    policy = train(tiny(demos, tmp_path, steps=2, eval={"final": False})).policy
+    env_cfg = env_config_for(load_dataset(demos).attrs, {"max_episode_steps": 20})
+    original = mw.MetaWorldPointCloudEnv.step
+    runs = {}
+    for every_frame in (False, True):
+        log = runs[every_frame] = {"actions": [], "renders": 0}
+
+        def recording(self, action, observe=True, log=log, every_frame=every_frame):
+            log["actions"].append(np.asarray(action).copy())
+            log["renders"] += observe or every_frame
+            return original(self, action, observe=observe or every_frame)
+
+        monkeypatch.setattr(mw.MetaWorldPointCloudEnv, "step", recording)
+        log["eval"] = evaluate(policy, env_cfg, episodes=2, n_envs=2, seed=5, progress=False)
+    lazy, full = runs[False], runs[True]
+    assert len(lazy["actions"]) == len(full["actions"]) == 40
+    assert all(np.array_equal(a, b) for a, b in zip(lazy["actions"], full["actions"]))  # bit for bit
+    assert lazy["eval"]["per_episode"] == full["eval"]["per_episode"]
+    # 2 observation steps, 4 actions a chunk: of every 4 frames the policy reads the last 2
+    assert (lazy["renders"], full["renders"]) == (20, 40)
 
 
 def test_the_eval_command_evaluates_a_run_in_the_environment_of_its_data(demos, tmp_path, capsys):

@@ -235,7 +235,7 @@ def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_d
     from bridgepolicy.data.dataset import load_dataset
     from bridgepolicy.train import train
 
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.time()
     data = dataset_for(suite, cell.task, data_dir)
     config = cell_config(suite, cell, data, work_dir / cell.id)
     result = train(config, resume=True)
@@ -258,6 +258,8 @@ def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_d
         "seconds_per_step": summary["seconds_per_step"],
         "steps_this_run": summary["steps_this_run"],  # cell_seconds covers only these when the cell resumed
         "cell_seconds": round(time.perf_counter() - t0, 1),
+        "started_at": round(started, 1),  # Unix time, so that cells run side by side can be lined up
+        "finished_at": round(time.time(), 1),
         "final_eval_seconds": result.final_eval["seconds"] if result.final_eval else None,
         "versions": _versions(),
         "git_commit": _git_commit(),
@@ -301,7 +303,10 @@ def run_suite(
                           minutes)
     for task in dict.fromkeys(c.task for c in todo):  # collected here, not by two workers at once
         dataset_for(suite, task, data_dir)
-    print(f"bench {suite.name}: {len(todo)} cells, {jobs} at a time", flush=True)
+    threads = max(cell_config(suite, c).threads for c in todo)
+    busy = f" ({jobs} x {threads} threads on {os.cpu_count()} cores: more threads than cores)" \
+        if threads and jobs * threads > (os.cpu_count() or 1) else ""
+    print(f"bench {suite.name}: {len(todo)} cells, {jobs} at a time{busy}", flush=True)
     done, failures = [], []
     job = functools.partial(_one_cell, suite, len(todo), results_dir, data_dir, work_dir, deadline, minutes, jobs)
     # a fresh interpreter per worker (torch's thread pool is not fork-safe); each worker takes the next cell

@@ -10,17 +10,17 @@ and the same farthest-point sampler. The calibration lives in one YAML or JSON f
     cam_to_base: 4x4 rows (or base_to_cam:, inverted on load)
     convention: opencv        # camera axes: opencv (x right, y down, z forward) or opengl (y up, z back)
     depth_scale: 0.001        # metres per depth unit (uint16 millimetres); 1.0 for metric float depth
+                              # (required for integer depth frames; float depth without it is read as metres)
     points_scale: 0.001       # the same for an organised cloud (the ZED SDK gives millimetres by default)
     depth_range: [0.1, 2.0]   # metres; readings outside (and 0, NaN, inf) are invalid
-    crop_low: [x, y, z]       # the workspace box in the base frame, metres
-    crop_high: [x, y, z]
+    crop_low: [x, y, z]       # the workspace box in the base frame, metres (required: no default box fits a
+    crop_high: [x, y, z]      # robot's table)
     n_points: 2048
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from bridgepolicy import pointcloud as pcl
+from bridgepolicy.configs import read_json
 
 CONVENTIONS = ("opencv", "opengl")
 # An OpenCV camera frame expressed in the OpenGL one (and back): flip y and z.
@@ -40,7 +41,7 @@ class CameraCalibration:
     intrinsics: list[list[float]]
     cam_to_base: list[list[float]]
     convention: str = "opencv"
-    depth_scale: float = 1.0
+    depth_scale: float | None = None  # metres per depth unit; None: float depth is metres, integer depth refused
     points_scale: float = 1.0
     depth_range: tuple[float, float] = (0.05, 5.0)
     crop_low: tuple[float, float, float] = (-1.0, -1.0, -0.05)
@@ -58,7 +59,7 @@ class CameraCalibration:
         lo, hi = self.depth_range
         if not 0 <= lo < hi:
             raise ValueError(f"depth_range must be [min, max] metres with 0 <= min < max, got {list(self.depth_range)}")
-        if self.depth_scale <= 0 or self.points_scale <= 0:
+        if (self.depth_scale is not None and self.depth_scale <= 0) or self.points_scale <= 0:
             raise ValueError("depth_scale and points_scale must be positive (metres per unit)")
         pcl.crop(np.zeros((0, 3)), self.crop_low, self.crop_high)  # validates the box
         if self.n_points < 1:
@@ -82,13 +83,17 @@ def load_calibration(path: str | os.PathLike, **overrides: Any) -> CameraCalibra
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"calibration file {path} does not exist")
-    text = path.read_text()
     if path.suffix.lower() in (".yaml", ".yml"):
         import yaml
 
-        raw = yaml.safe_load(text)
+        try:
+            raw = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as e:
+            where = getattr(e, "problem_mark", None)
+            at = f" at line {where.line + 1}, column {where.column + 1}" if where else ""
+            raise ValueError(f"{path} is not valid YAML{at}: {getattr(e, 'problem', None) or e}") from None
     elif path.suffix.lower() == ".json":
-        raw = json.loads(text)
+        raw = read_json(path)
     else:
         raise ValueError(f"{path}: calibration must be a .yaml, .yml or .json file")
     if not isinstance(raw, dict):
@@ -109,6 +114,11 @@ def calibration_from_dict(raw: dict[str, Any], source: str = "calibration") -> C
     for key in ("intrinsics", "cam_to_base"):
         if key not in raw:
             raise ValueError(f"{source}: missing {key!r} (see docs/real-robot.md for the file's format)")
+    for key in ("crop_low", "crop_high"):
+        if key not in raw:
+            raise ValueError(f"{source}: missing {key!r}: the workspace box in the robot's base frame, in metres, "
+                             "whose floor sits just above the table (no default box fits a real workspace; see "
+                             "docs/real-robot.md)")
     known = {f.name for f in dataclasses.fields(CameraCalibration)} - {"extra"}
     extra = {k: raw.pop(k) for k in list(raw) if k not in known}
     for key in ("depth_range", "crop_low", "crop_high"):
@@ -144,8 +154,16 @@ class DepthCamera:
                 raise ValueError(f"depth must be an (H, W) image, got shape {depth.shape}")
             if not (np.issubdtype(depth.dtype, np.floating) or np.issubdtype(depth.dtype, np.integer)):
                 raise TypeError(f"depth must hold numbers, got dtype {depth.dtype}")
-            z = depth.reshape(-1).astype(np.float64) * c.depth_scale
+            scale = c.depth_scale
+            if scale is None:
+                if not np.issubdtype(depth.dtype, np.floating):
+                    raise ValueError(f"a {depth.dtype} depth image needs depth_scale in the calibration (metres per "
+                                     "unit: 0.001 for millimetres, as most depth cameras give)")
+                scale = 1.0  # float depth: metres
+            z = depth.reshape(-1).astype(np.float64) * scale
             valid = np.flatnonzero(np.isfinite(z) & (z >= c.depth_range[0]) & (z <= c.depth_range[1]) & (z > 0))
+            if not len(valid):
+                raise ValueError(f"the depth image holds no valid reading: {_depth_census(z, c.depth_range)}")
             cam = self._rays_for(*depth.shape)[valid] * z[valid, None]  # OpenGL camera frame
             return pcl.transform_points(cam, c.cam_to_base_gl, "cam_to_base"), valid
         points = np.asarray(points)
@@ -155,6 +173,9 @@ class DepthCamera:
         dist = np.linalg.norm(xyz, axis=1)
         with np.errstate(invalid="ignore"):
             valid = np.flatnonzero(np.isfinite(xyz).all(axis=1) & (dist >= c.depth_range[0]) & (dist <= c.depth_range[1]))
+        if not len(valid):
+            dist[~np.isfinite(xyz).all(axis=1)] = np.nan
+            raise ValueError(f"the organised cloud holds no valid point: {_depth_census(dist, c.depth_range)}")
         return pcl.transform_points(xyz[valid], c.T, "cam_to_base"), valid
 
     def cloud(self, depth: np.ndarray | None = None, points: np.ndarray | None = None,
@@ -175,6 +196,22 @@ class DepthCamera:
             base = pcl.crop(base, c.crop_low, c.crop_high)
         idx = pcl.farthest_point_sample(base, c.n_points, c.fps, c.few_points)
         return base[idx].astype(np.float32)
+
+
+def _depth_census(z: np.ndarray, depth_range: tuple[float, float]) -> str:
+    """What the readings of a frame with no valid one were, in words (z in metres, one per pixel)."""
+    finite = np.isfinite(z)
+    with np.errstate(invalid="ignore"):
+        counts = {"are 0 (no return)": int(np.sum(z == 0)), "are NaN or inf": int(np.sum(~finite)),
+                  "are negative": int(np.sum(z < 0)),
+                  f"lie outside depth_range [{depth_range[0]:g}, {depth_range[1]:g}] m": int(
+                      np.sum(finite & (z > 0) & ((z < depth_range[0]) | (z > depth_range[1]))))}
+    parts = [f"{n} {what}" for what, n in counts.items() if n]
+    hint = ""
+    if counts[f"lie outside depth_range [{depth_range[0]:g}, {depth_range[1]:g}] m"]:
+        lo, hi = float(np.nanmin(np.where(z > 0, z, np.nan))), float(np.nanmax(z[finite]))
+        hint = f" (the readings span {lo:.4g} to {hi:.4g} m: is depth_scale / points_scale right?)"
+    return f"of {len(z)} pixels, " + ", ".join(parts) + hint
 
 
 def unpack_zed_rgba(packed: np.ndarray) -> np.ndarray:

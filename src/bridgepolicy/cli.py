@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from typing import Callable
 
@@ -131,6 +132,7 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int)
     p.add_argument("--out")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="replace the run that --out holds (default: refuse)")
     p.add_argument("--no-eval", action="store_true", help="skip the final evaluation in the simulator")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config value, e.g. --set lr=3e-4 --set policy.unet=simple --set eval.episodes=5")
@@ -147,7 +149,9 @@ def _train(args: argparse.Namespace) -> int:
             overrides[key] = getattr(args, key)
     if args.no_eval:
         overrides.setdefault("eval", {})["final"] = False
-    result = train(preset(args.preset, **overrides), resume=args.resume)
+    if args.resume and args.overwrite:
+        raise ValueError("--resume continues the run in --out and --overwrite replaces it: pass one of them")
+    result = train(preset(args.preset, **overrides), resume=args.resume, overwrite=args.overwrite)
     print(json.dumps(result.summary))
     return 0
 
@@ -315,14 +319,18 @@ def _serve(args: argparse.Namespace) -> int:
     import torch
 
     from bridgepolicy.serving import PolicyServer, ServerConfig
-    from bridgepolicy.train import load_trained
+    from bridgepolicy.train import load_trained, resolve_device
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    policy = load_trained(args.checkpoint).to(args.device)
+    # the values are checked before the checkpoint is loaded
     config = ServerConfig(host=args.host, port=args.port, max_message_bytes=int(args.max_message_mb * 2**20),
                           max_batch=args.max_batch, warmup=args.warmup, log_every=args.log_every)
+    if args.threads < 0:
+        raise ValueError(f"--threads must be 0 (torch's default) or more, got {args.threads}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
+    policy = load_trained(args.checkpoint).to(device)
     server = PolicyServer(policy, config)
     if args.warmup:
         times = server.warmup()
@@ -432,6 +440,8 @@ def _convert(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bridgepolicy", description=__doc__)
+    parser.add_argument("--debug", action="store_true",
+                        help=f"show the traceback of an error (or set {DEBUG_VARIABLE}=1)")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (help_text, arguments, handler) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text)
@@ -440,13 +450,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+DEBUG_VARIABLE = "BRIDGEPOLICY_DEBUG"
+# Errors the library raises for bad input, a missing file or a refused action carry their own explanation
+USER_ERRORS = (ValueError, KeyError, TypeError, OSError, RuntimeError)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run a command; an error ends in one line that names what is at fault and exit code 2 (``--debug`` or
+    BRIDGEPOLICY_DEBUG=1 shows the traceback instead)."""
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError, RuntimeError) as e:
-        # Errors the library raises for bad input carry their own explanation: no traceback.
-        print(f"bridgepolicy {args.command}: error: {e}", file=sys.stderr)
+    except Exception as e:
+        if args.debug or os.environ.get(DEBUG_VARIABLE, "") not in ("", "0"):
+            raise
+        text = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+        if not isinstance(e, USER_ERRORS) or not text:
+            text = f"{type(e).__name__}: {text} (bridgepolicy --debug {args.command} ... shows the traceback)"
+        print(f"bridgepolicy {args.command}: error: {text}", file=sys.stderr)
         return 2
 
 

@@ -97,10 +97,15 @@ def evaluate(
                     POINT_CLOUD: torch.from_numpy(np.stack([o["point_cloud"] for o in obs])),
                 }
                 actions = policy.select_action(batch, generator=gen).cpu().numpy()
+                # The next frame is rendered only if the policy will read it: with more actions queued than it
+                # keeps frames, it leaves the history before the next chunk is predicted, so the last frame
+                # stands in for it (the same actions, bit for bit; a render and a cloud saved per env step)
+                observe = policy.queued_actions < policy.config.n_obs_steps
                 for j, env in enumerate(active):
                     if done[j]:
                         continue  # finished episodes keep their last observation in the batch
-                    obs[j], _, _, truncated, info = env.step(actions[j])
+                    frame, _, _, truncated, info = env.step(actions[j], observe=observe)
+                    obs[j] = frame if frame is not None else obs[j]
                     if info["success"]:
                         success_at[j] = t + 1
                     if info["success"] or truncated:

@@ -6,10 +6,30 @@ to 0 instead of blowing up. Point clouds are normalised per xyz channel over all
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 from torch import nn
 
 MIN_RANGE = 1e-4
+
+
+OUTLIER_RATIO = 10.0  # a range this many times wider than where 99.8% of the values lie is set by outliers
+
+
+def _warn_if_an_outlier_sets_the_range(name: str, x: torch.Tensor) -> None:
+    """Warn, naming the channel, when a few extreme values set a channel's min-max range: then the rest of
+    the data is squeezed into a sliver of [-1, 1] (a sensor glitch in the demonstrations, say)."""
+    if len(x) < 1000:  # too few samples to tell an outlier from the tail
+        return
+    rows = x[:: max(1, len(x) // 200_000)]
+    lo, hi = torch.quantile(rows, torch.tensor([0.001, 0.999]), dim=0)
+    full, robust = x.amax(0) - x.amin(0), hi - lo
+    for ch in torch.nonzero((robust > MIN_RANGE) & (full > OUTLIER_RATIO * robust)).flatten().tolist():
+        warnings.warn(
+            f"normalizer.fit: {name!r} channel {ch} spans [{float(x[:, ch].min()):.6g}, {float(x[:, ch].max()):.6g}] "
+            f"but 99.8% of its values lie in [{float(lo[ch]):.6g}, {float(hi[ch]):.6g}]: a few extreme values (a "
+            "glitch in the data?) set the range that maps to [-1, 1], which squeezes the rest", stacklevel=4)
 
 
 class MinMaxNormalizer(nn.Module):
@@ -37,6 +57,7 @@ class MinMaxNormalizer(nn.Module):
             x = x.reshape(-1, d)
             if not torch.isfinite(x).all():
                 raise ValueError(f"normalizer.fit: {name!r} contains NaN or inf")
+            _warn_if_an_outlier_sets_the_range(name, x)
             getattr(self, f"{name}_min").copy_(x.amin(0))
             getattr(self, f"{name}_max").copy_(x.amax(0))
         self._known_fitted = False

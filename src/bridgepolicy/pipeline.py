@@ -7,9 +7,9 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
-from bridgepolicy.configs import to_dict
+from bridgepolicy.configs import Range, to_dict, validate
 
 
 @dataclass
@@ -24,6 +24,12 @@ class RunConfig:
     gifs: int = 2
     seed: int = 0
     out: str = "outputs/run"
+
+    LIMITS: ClassVar[dict[str, Range]] = {"episodes": Range(1), "n_points": Range(1), "eval_episodes": Range(1),
+                                          "gifs": Range(0)}
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 def run(config: RunConfig) -> dict[str, Any]:

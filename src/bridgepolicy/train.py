@@ -21,15 +21,16 @@ import math
 import os
 import shutil
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 import torch.distributed as dist
 
-from bridgepolicy.configs import from_dict, to_dict
+from bridgepolicy.configs import Range, from_dict, read_json, to_dict, validate
 from bridgepolicy.data.dataset import (
     Demonstrations, WindowDataset, WindowSource, data_shapes, load_dataset, split_episodes,
 )
@@ -47,6 +48,12 @@ class EvalSettings:
     final: bool = True
     gifs: int = 0  # rollouts of the final evaluation saved as GIF
     env: dict = field(default_factory=dict)  # MetaWorldConfig overrides (task and cloud come from the dataset)
+
+    LIMITS: ClassVar[dict[str, Range]] = {"every_steps": Range(0), "every_epochs": Range(0), "episodes": Range(1),
+                                          "n_envs": Range(1), "gifs": Range(0)}
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 PRECISIONS = ("fp32", "bf16", "bf16-encoders")
@@ -87,6 +94,19 @@ class TrainConfig:
     progress: bool = True
     eval: EvalSettings = field(default_factory=EvalSettings)
 
+    CHOICES: ClassVar[dict[str, tuple]] = {"precision": PRECISIONS}
+    LIMITS: ClassVar[dict[str, Range]] = {
+        "steps": Range(1), "epochs": Range(1), "batch_size": Range(1), "lr": Range(0, open_low=True),
+        "weight_decay": Range(0), "warmup_steps": Range(0), "ema_power": Range(0, open_low=True),
+        "ema_max_decay": Range(0, 1), "val_ratio": Range(0, 1, open_high=True), "grad_clip": Range(0),
+        "log_every": Range(1), "checkpoint_every": Range(1), "keep_checkpoints": Range(1), "threads": Range(0),
+    }
+
+    def __post_init__(self) -> None:
+        if isinstance(self.eval, dict):
+            self.eval = from_dict(EvalSettings, self.eval, "eval")
+        validate(self)
+
 
 # Every hyperparameter of a preset in one place. `paper` is the paper's simulation table (Table 9) with
 # DP3's optimiser, warmup and EMA; `cpu` is a budget two cores carry in minutes.
@@ -125,6 +145,26 @@ class TrainResult:
     evaluations: list[dict[str, Any]]
     final_eval: dict[str, Any] | None
     summary: dict[str, Any]  # what summary.json holds (empty on ranks other than 0)
+
+
+def resolve_device(name: str) -> torch.device:
+    """A torch device from a name ("cpu", "cuda", "cuda:1", "auto": CUDA if there is one), refusing one that
+    this torch cannot use, with the reason."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"device must be cpu, cuda, cuda:N or auto, got {name!r}") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device={name!r}, but this torch ({torch.__version__}) sees no CUDA device: use "
+                             "device=cpu (or auto)")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"device={name!r}, but this machine has {torch.cuda.device_count()} CUDA device(s)")
+    elif device.type != "cpu":
+        raise ValueError(f"device must be cpu, cuda, cuda:N or auto, got {name!r}")
+    return device
 
 
 # -- distributed --------------------------------------------------------------------------------------
@@ -168,20 +208,63 @@ def _write_checkpoint(ckpt_dir: Path, step: int, state: dict, ema_policy: Policy
     return final
 
 
+def complete_checkpoints(out: str | os.PathLike) -> list[Path]:
+    """A run folder's checkpoints that hold everything a resume reads, oldest first."""
+    found = []
+    for p in (Path(out) / "checkpoints").glob("step_*"):
+        if p.name.removeprefix("step_").isdigit() and all(
+                (p / f).is_file() for f in (STATE_NAME, "policy/config.json", "policy/model.safetensors")):
+            found.append(p)
+    return sorted(found, key=lambda p: int(p.name.removeprefix("step_")))
+
+
 def latest_checkpoint(out: str | os.PathLike) -> Path | None:
-    """The newest complete checkpoint of a run folder, or None."""
-    ckpt_dir = Path(out) / "checkpoints"
-    pointer = ckpt_dir / LATEST_NAME
-    if not pointer.is_file():
+    """The newest complete checkpoint of a run folder, or None. ``latest`` names it; if that file is missing,
+    unreadable or names anything else, the newest complete checkpoint is used all the same, with a warning."""
+    complete = complete_checkpoints(out)
+    if not complete:
         return None
-    path = ckpt_dir / pointer.read_text().strip()
-    return path if (path / STATE_NAME).is_file() else None
+    pointer = Path(out) / "checkpoints" / LATEST_NAME
+    try:
+        named = pointer.read_text().strip()
+    except (OSError, UnicodeDecodeError):
+        named = None
+    newest = complete[-1]
+    if named != newest.name:
+        said = "is missing or unreadable" if named is None else f"names {named!r}"
+        warnings.warn(f"{pointer} {said}: resuming from the newest complete checkpoint, {newest.name}", stacklevel=2)
+    return newest
 
 
-def _prune(ckpt_dir: Path, keep: int) -> None:
-    done = sorted(p for p in ckpt_dir.glob("step_*") if p.is_dir())
+def _prune(ckpt_dir: Path, keep: int, current: Path) -> None:
+    """Delete all but the newest ``keep`` checkpoints; never ``current``, the one just written."""
+    done = complete_checkpoints(ckpt_dir.parent)
     for p in done[:-keep] if keep > 0 else []:
-        shutil.rmtree(p, ignore_errors=True)
+        if p != current:
+            shutil.rmtree(p, ignore_errors=True)
+
+
+RUN_FILES = ("checkpoints", "policy", "eval", "evals", "tensorboard", "metrics.jsonl", "train_config.json",
+             "summary.json")  # what train() writes into a run folder
+
+
+def _run_held(out: Path) -> str | None:
+    """What of a training run the folder holds, in words (None: nothing)."""
+    if ckpts := complete_checkpoints(out):
+        return f"checkpoints up to {ckpts[-1].name}"
+    if (out / "policy" / "config.json").is_file() or (out / "train_config.json").is_file():
+        return "a trained policy" if (out / "policy" / "config.json").is_file() else "a run's config"
+    return None
+
+
+def _clear_run(out: Path) -> None:
+    """Remove what an earlier run wrote into ``out`` (only the names train() writes; anything else stays)."""
+    for name in RUN_FILES:
+        p = out / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
 
 
 # -- the loop -----------------------------------------------------------------------------------------
@@ -214,25 +297,31 @@ def _windows(config: TrainConfig, data: Demonstrations | WindowSource, policy: P
     return WindowDataset(data, episodes=train_eps, **policy.config.windows), val
 
 
-def train(config: TrainConfig, resume: bool = False, data: Demonstrations | WindowSource | None = None
-          ) -> TrainResult:
+def train(config: TrainConfig, resume: bool = False, data: Demonstrations | WindowSource | None = None,
+          overwrite: bool = False) -> TrainResult:
     """Train ``config.head`` on ``config.dataset`` (or on ``data`` in memory: a ``Demonstrations`` or any
-    window source with ``len``, ``batch(indices)`` and ``normalizer_stats()``); returns the EMA policy."""
+    window source with ``len``, ``batch(indices)`` and ``normalizer_stats()``); returns the EMA policy.
+
+    ``resume`` continues the run in ``config.out`` from its newest complete checkpoint (a new run if it has
+    none). Without it, a folder that holds another run is refused unless ``overwrite`` says to replace it."""
     from tqdm import tqdm
 
-    if config.precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, got {config.precision!r}")
-    if config.grad_clip < 0:
-        raise ValueError(f"grad_clip must be 0 (off) or a positive gradient norm, got {config.grad_clip}")
+    out = Path(config.out)
+    if not resume and (held := _run_held(out)):
+        if not overwrite:
+            raise FileExistsError(f"{out} holds another run ({held}); continue it with resume=True (--resume) or "
+                                  "replace it with overwrite=True (--overwrite)")
+        if int(os.environ.get("RANK", 0)) == 0:
+            _clear_run(out)
+
     rank, world = _dist_setup()
     if config.batch_size % world:
         raise ValueError(f"batch_size {config.batch_size} must be divisible by the number of processes {world}")
     if config.threads:
         torch.set_num_threads(config.threads)
-    device = torch.device(config.device if config.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = resolve_device(config.device)
     if device.type == "cuda" and world > 1:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-    out = Path(config.out)
     ckpt_dir = out / "checkpoints"
 
     demos = load_dataset(config.dataset) if data is None else data
@@ -273,7 +362,7 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
     model = policy
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=True)
-    writer = _Logger(out, enabled=rank == 0, resume=bool(step))
+    writer = _Logger(out, enabled=rank == 0, resume_at=step)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         (out / "train_config.json").write_text(json.dumps(to_dict(config), indent=2))
@@ -318,8 +407,8 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
                     "scheduler": sched.state_dict(), "ema": ema.state_dict(), "history": history,
                     "evaluations": evaluations,
                 }
-                _write_checkpoint(ckpt_dir, step, state, _ema_policy(policy, ema, config), config)
-                _prune(ckpt_dir, config.keep_checkpoints)
+                written = _write_checkpoint(ckpt_dir, step, state, _ema_policy(policy, ema, config), config)
+                _prune(ckpt_dir, config.keep_checkpoints, written)
             if world > 1:
                 dist.barrier()
     bar.close()
@@ -403,7 +492,7 @@ def _check_same_run(out: Path, config: TrainConfig) -> None:
     def as_saved(c: TrainConfig) -> dict[str, Any]:  # tuples become lists, as in the file
         return json.loads(json.dumps(to_dict(c)))
 
-    before, now = json.loads(saved.read_text()), as_saved(config)
+    before, now = read_json(saved), as_saved(config)
     # a key that an older version did not write had its default then
     defaults = as_saved(TrainConfig())
     before = {k: before.get(k, defaults.get(k)) for k in set(before) | set(now)}
@@ -437,7 +526,11 @@ def _ema_policy(policy: Policy, ema, config: TrainConfig) -> Policy:
 
 
 def _restore(ckpt: Path, policy, opt, sched, ema) -> tuple[int, list, list]:
-    state = torch.load(ckpt / STATE_NAME, weights_only=True)
+    try:
+        state = torch.load(ckpt / STATE_NAME, weights_only=True)
+    except Exception as e:  # a truncated or damaged file: refuse, rather than start over and prune
+        raise ValueError(f"{ckpt / STATE_NAME} cannot be read ({type(e).__name__}: {e}); delete {ckpt} to resume from "
+                         "the checkpoint before it, or start over with --overwrite") from None
     try:
         policy.load_state_dict(state["model"])
     except RuntimeError as e:
@@ -482,20 +575,37 @@ def _summary(config, steps, steps_this_run, seconds, history, evaluations, final
     }
 
 
+def _logged_step(line: str) -> float:
+    """The step of a metrics.jsonl line (inf for a line that does not parse: a write cut off by a kill)."""
+    try:
+        return float(json.loads(line)["step"])
+    except (ValueError, KeyError, TypeError):
+        return math.inf
+
+
 class _Logger:
     """Metrics to metrics.jsonl and TensorBoard (rank 0 only)."""
 
-    def __init__(self, out: Path, enabled: bool, resume: bool):
+    def __init__(self, out: Path, enabled: bool, resume_at: int = 0):
+        """``resume_at``: the step of the checkpoint a resumed run starts from; what was logged after it (by
+        the run that was killed) is dropped, so that the logs end where the checkpoint ends."""
         self.enabled = enabled
         self.tb = None
         if not enabled:
             return
         out.mkdir(parents=True, exist_ok=True)
-        self.file = open(out / "metrics.jsonl", "a" if resume else "w")
+        path = out / "metrics.jsonl"
+        if resume_at and path.is_file():
+            kept = [line for line in path.read_text().splitlines(keepends=True) if _logged_step(line) <= resume_at]
+            tmp = path.with_name(".metrics.jsonl.tmp")
+            tmp.write_text("".join(kept))
+            os.replace(tmp, path)
+        self.file = open(path, "a" if resume_at else "w")
         try:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.tb = SummaryWriter(str(out / "tensorboard"))
+            # purge_step: TensorBoard drops the events of later steps that the killed run wrote
+            self.tb = SummaryWriter(str(out / "tensorboard"), purge_step=resume_at + 1 if resume_at else None)
         except ImportError:  # tensorboard is optional at run time
             self.tb = None
 

@@ -8,11 +8,12 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 
-from bridgepolicy.data.dataset import write_dataset
+from bridgepolicy.configs import Range, validate
+from bridgepolicy.data.dataset import check_target, write_dataset
 from bridgepolicy.envs.metaworld import MetaWorldConfig, MetaWorldPointCloudEnv, expert_policy
 
 
@@ -25,6 +26,12 @@ class CollectConfig:
     save_image: bool = False  # also store data/img (costs an RGB render per step)
     save_depth: bool = False
     env: MetaWorldConfig = field(default_factory=MetaWorldConfig)
+
+    LIMITS: ClassVar[dict[str, Range]] = {"episodes": Range(1), "max_attempts": Range(1),
+                                          "steps_after_success": Range(0)}
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 @dataclass
@@ -84,6 +91,8 @@ def collect(config: CollectConfig, out: str | Path | None = None, overwrite: boo
     """
     from tqdm import tqdm
 
+    if out is not None:
+        check_target(out, overwrite)  # before minutes of collecting, not after
     env_cfg = dataclasses.replace(config.env, render_image=config.save_image, render_depth=config.save_depth)
     env = MetaWorldPointCloudEnv(env_cfg)
     max_attempts = config.max_attempts or 3 * config.episodes

@@ -32,7 +32,8 @@ from typing import Any, Iterable
 import numpy as np
 
 from bridgepolicy import pointcloud as pcl
-from bridgepolicy.data.dataset import DatasetError, write_dataset
+from bridgepolicy.configs import read_json
+from bridgepolicy.data.dataset import DatasetError, check_complete, check_target, write_dataset
 
 FORMATS = ("dp3", "robomimic", "lerobot")
 ROBOMIMIC_STATE_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
@@ -115,9 +116,7 @@ def convert(fmt: str, source: str | os.PathLike, out: str | os.PathLike, cloud: 
     source = Path(source)
     if not source.exists():
         raise FileNotFoundError(f"{source} does not exist")
-    out = Path(out)
-    if out.exists() and not overwrite:  # fail before the (possibly long) read
-        raise FileExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
+    out = check_target(out, overwrite)  # fail before the (possibly long) read
     cloud = cloud or CloudOptions()
     report = ConversionReport(fmt, str(source))
     episodes, attrs = readers[fmt](source, **options)
@@ -178,10 +177,13 @@ def read_dp3(source: Path, keep_images: bool = False) -> tuple[list[dict], dict]
                                ("action", "action" in data)) if not ok]
     if missing:
         raise ConversionError(f"{source}: data/ lacks {', '.join(missing)}; it holds {sorted(data.keys())}")
-    ends = np.asarray(root["meta/episode_ends"][:]).astype(np.int64)
     arrays = {"point_cloud": data["point_cloud"], "state": data[state_key], "action": data["action"]}
     if keep_images:
         arrays.update({k: data[k] for k in ("img", "depth") if k in data})
+    check_complete(source, "meta/episode_ends", root["meta/episode_ends"])
+    for k, a in arrays.items():  # a missing chunk would read as zeros
+        check_complete(source, f"data/{k if k != 'state' else state_key}", a)
+    ends = np.asarray(root["meta/episode_ends"][:]).astype(np.int64)
     lengths = {k: a.shape[0] for k, a in arrays.items()}
     if len(set(lengths.values())) != 1 or ends.ndim != 1 or len(ends) == 0 or ends[-1] != lengths["action"] \
             or np.any(np.diff(ends) <= 0) or ends[0] <= 0:
@@ -246,7 +248,7 @@ def read_lerobot(source: Path, state_key: str = "observation.state",
     info_path = source / "meta" / "info.json"
     if not info_path.is_file():
         raise ConversionError(f"{source}: a LeRobot dataset has meta/info.json")
-    info = json.loads(info_path.read_text())
+    info = read_json(info_path)
     version = str(info.get("codebase_version", ""))
     if not re.match(r"v[23]\.", version):
         raise ConversionError(f"{info_path}: codebase_version {version!r}; this reads LeRobot v3.x (and v2.x) datasets")

@@ -14,9 +14,11 @@ crash never leaves a half-written dataset under the target name.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import shutil
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Protocol
@@ -34,6 +36,46 @@ class DatasetError(ValueError):
     """A path that is not a dataset, or a store whose arrays do not fit together."""
 
 
+WRITER = "bridgepolicy"  # the root attribute "written_by" of every dataset write_dataset makes
+
+
+def is_library_dataset(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a dataset this library wrote: a zarr group whose attributes say so ("written_by",
+    or the "source" that collect and convert recorded before that attribute existed)."""
+    path = Path(path)
+    try:
+        attrs = json.loads((path / ".zattrs").read_text()) if (path / ".zgroup").is_file() else None
+    except (OSError, ValueError):
+        return False
+    if not isinstance(attrs, dict) or not (path / "meta" / "episode_ends").exists():
+        return False
+    source = attrs.get("source")
+    return (attrs.get("written_by") == WRITER or (isinstance(source, str) and source.startswith("bridgepolicy "))
+            or (isinstance(source, dict) and "format" in source))
+
+
+def check_target(path: str | os.PathLike, overwrite: bool) -> Path:
+    """Refuse to write a dataset at ``path`` if something stands there (unless ``overwrite`` and it is a
+    dataset this library wrote: anything else is never replaced) or if its folder cannot be written; called
+    before the work of collecting or converting, and again by write_dataset."""
+    path = Path(path)
+    if path.exists() or path.is_symlink():
+        if not overwrite:
+            raise FileExistsError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
+        if not is_library_dataset(path):
+            what = "a file" if path.is_file() else "a folder" if path.is_dir() else "something"
+            raise FileExistsError(f"{path} is {what} that this library did not write as a dataset, so --overwrite "
+                                  "does not replace it: choose another --out, or move it away yourself")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise NotADirectoryError(f"cannot write {path}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise PermissionError(f"cannot write {path}: {parent} is not writable")
+    return path
+
+
 def write_dataset(
     path: str | os.PathLike, episodes: Iterable[dict[str, np.ndarray]], attrs: dict[str, Any] | None = None,
     overwrite: bool = False,
@@ -45,9 +87,7 @@ def write_dataset(
     import numcodecs
     import zarr
 
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
+    path = check_target(path, overwrite)
     episodes = list(episodes)
     if not episodes:
         raise ValueError("no episodes to write")
@@ -70,10 +110,12 @@ def write_dataset(
             if k != "img":
                 data = data.astype(np.float32)
             chunks = (min(100, len(data)), *data.shape[1:])
-            root.create_array(f"data/{k}", data=data, chunks=chunks, compressor=compressor)
+            # every chunk is written, zeros too, so that a missing one means a damaged store (load_dataset)
+            root.create_array(f"data/{k}", data=data, chunks=chunks, compressor=compressor,
+                              config={"write_empty_chunks": True})
         ends = np.cumsum(lengths).astype(np.int64)
         root.create_array("meta/episode_ends", data=ends, chunks=(len(ends),), compressor=None)
-        root.attrs.update(attrs or {})
+        root.attrs.update({**(attrs or {}), "written_by": WRITER})
         if path.exists():
             old = path.with_name(f".{path.name}.old")
             shutil.rmtree(old, ignore_errors=True)
@@ -133,9 +175,11 @@ def load_dataset(path: str | os.PathLike, keys: Iterable[str] | None = None) -> 
         raise DatasetError(f"{path} does not exist")
     try:
         root = zarr.open_group(path, mode="r")
-    except Exception as e:  # not a zarr group at all
+        members = set(_walk(root))
+    except Exception as e:  # not a zarr group at all, or metadata that does not parse
+        if (broken := _unparsable_metadata(path)) is not None:
+            raise DatasetError(f"{broken} is not valid JSON ({e}): the store's metadata is damaged") from None
         raise DatasetError(f"{path} is not a zarr dataset ({type(e).__name__}: {e})") from None
-    members = set(_walk(root))
     missing = [f"data/{k}" for k in REQUIRED if f"data/{k}" not in members]
     if "meta/episode_ends" not in members:
         missing.append("meta/episode_ends")
@@ -145,13 +189,56 @@ def load_dataset(path: str | os.PathLike, keys: Iterable[str] | None = None) -> 
             f"(expected data/point_cloud, data/state, data/action and meta/episode_ends)"
         )
     wanted = list(keys) if keys is not None else [k for k in (*REQUIRED, *OPTIONAL) if f"data/{k}" in members]
+    names = [f"data/{k}" for k in wanted] + ["meta/episode_ends"]
+    for name in names:  # a chunk missing from the store would read as its fill value: refuse instead
+        check_complete(path, name, root[name])
     try:
-        data = {k: np.asarray(root[f"data/{k}"][:]) for k in wanted}
-        ends = np.asarray(root["meta/episode_ends"][:]).astype(np.int64)
+        arrays = {name: np.asarray(root[name][:]) for name in names}
     except Exception as e:
         raise DatasetError(f"{path}: could not read the arrays ({type(e).__name__}: {e}); the store may be truncated") from None
+    for name, a in arrays.items():
+        if a.dtype.kind not in "biuf":
+            raise DatasetError(f"{path}: {name} holds {a.dtype} values; a dataset holds numbers")
+    ends = _episode_ends(path, arrays.pop("meta/episode_ends"))
+    data = {name.removeprefix("data/"): a for name, a in arrays.items()}
     _check_consistent(path, data, ends)
     return Demonstrations(data, ends, dict(root.attrs))
+
+
+def check_complete(path: Path, name: str, array) -> None:
+    """Refuse an array that lacks chunks (an interrupted copy or sync): zarr would read them as the fill
+    value, all zeros, without a word. Names the missing chunks when the store is a folder."""
+    if array.nchunks_initialized == array.nchunks:
+        return
+    grid = [range(-(-n // c)) for n, c in zip(array.shape, array.chunks)]
+    present = {f.name for f in (path / name).iterdir()} if (path / name).is_dir() else set()
+    separator = "/" if any((path / name / f).is_dir() for f in present) else "."
+    expected = [separator.join(map(str, idx)) for idx in np.ndindex(*[len(g) for g in grid])]
+    missing = [k for k in expected if k not in present and not (path / name / k).exists()]
+    shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+    raise DatasetError(f"{path}: {name} is missing {array.nchunks - array.nchunks_initialized} of its {array.nchunks} "
+                       f"chunks ({shown or 'in its store'}); they would read as zeros. Copy the dataset again "
+                       "or collect it anew")
+
+
+def _episode_ends(path: Path, ends: np.ndarray) -> np.ndarray:
+    """meta/episode_ends as integers; float values are accepted only when they are whole numbers."""
+    if ends.dtype.kind == "f":
+        if not np.all(np.isfinite(ends)) or not np.all(ends == np.round(ends)):
+            raise DatasetError(f"{path}: meta/episode_ends must hold whole step counts, got {ends.tolist()[:10]}")
+        warnings.warn(f"{path}: meta/episode_ends is stored as {ends.dtype}; read as integers", stacklevel=3)
+    return ends.astype(np.int64)
+
+
+def _unparsable_metadata(path: Path) -> Path | None:
+    """The first of a zarr store's metadata files (.zgroup, .zarray, .zattrs, zarr.json) that is not JSON."""
+    for f in sorted(path.rglob("*")):
+        if f.name in (".zgroup", ".zarray", ".zattrs", "zarr.json") and f.is_file():
+            try:
+                json.loads(f.read_text())
+            except (ValueError, UnicodeDecodeError):
+                return f
+    return None
 
 
 def _walk(group, prefix: str = "") -> Iterable[str]:
@@ -246,9 +333,19 @@ class WindowDataset(torch.utils.data.Dataset):
         return {
             ACTION: self.demos.data["action"][rows],
             STATE: self.demos.data["state"][rows],
-            # min and max per channel over every point are all the normaliser needs
-            POINT_CLOUD: np.stack([pc.min(axis=(0, 1)), pc.max(axis=(0, 1))]),
+            POINT_CLOUD: cloud_stats(pc),
         }
+
+
+def cloud_stats(points: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
+    """Rows for the normaliser from clouds (..., C): the min and the max per channel over every point (all
+    the normaliser's range needs), then up to 100,000 of the points evenly spread, by which it can tell
+    whether a few outlying points set that range."""
+    flat = points.reshape(-1, points.shape[-1])
+    sample = flat[:: max(1, len(flat) // 100_000)]
+    if isinstance(flat, torch.Tensor):
+        return torch.cat([flat.amin(0, keepdim=True), flat.amax(0, keepdim=True), sample])
+    return np.concatenate([flat.min(0, keepdims=True), flat.max(0, keepdims=True), sample])
 
 
 class WindowSource(Protocol):
@@ -288,7 +385,7 @@ class InMemoryWindows:
     def normalizer_stats(self) -> dict[str, Any]:
         w = self.windows
         return {ACTION: w[ACTION].flatten(0, 1), STATE: w[STATE].flatten(0, 1),
-                POINT_CLOUD: torch.stack([w[POINT_CLOUD].amin(dim=(0, 1, 2)), w[POINT_CLOUD].amax(dim=(0, 1, 2))])}
+                POINT_CLOUD: cloud_stats(w[POINT_CLOUD])}
 
 
 def data_shapes(data: Demonstrations | WindowSource) -> dict[str, int]:

@@ -19,12 +19,13 @@ import atexit
 import dataclasses
 import weakref
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 
 from bridgepolicy import pointcloud as pcl
+from bridgepolicy.configs import Range, validate
 from bridgepolicy.envs.rendering import select_backend
 from bridgepolicy.envs.tasks import resolve_task
 
@@ -51,7 +52,10 @@ class MetaWorldConfig:
     hide_sites: bool = True  # goal and target markers are not part of the scene a camera would see
     max_episode_steps: int = 200  # DP3's episode length for MetaWorld
 
+    LIMITS: ClassVar[dict[str, Range]] = {"n_points": Range(1), "max_episode_steps": Range(1)}
+
     def __post_init__(self) -> None:
+        validate(self)
         self.task = resolve_task(self.task)
         if self.fps not in pcl.FPS_METHODS:
             raise ValueError(f"fps must be one of {pcl.FPS_METHODS}, got {self.fps!r}")
@@ -132,7 +136,9 @@ class MetaWorldPointCloudEnv(gym.Env):
         self._t = 0
         return self._observe(), {**info, "success": False}
 
-    def step(self, action):
+    def step(self, action, observe: bool = True):
+        """gymnasium's step; ``observe=False`` skips rendering the observation (most of a step's cost) and
+        returns None in its place, for a caller that will not read it."""
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
@@ -142,7 +148,7 @@ class MetaWorldPointCloudEnv(gym.Env):
         self._t += 1
         success = bool(info.get("success", 0.0))
         truncated = self._t >= self.config.max_episode_steps
-        return self._observe(), float(reward), False, truncated, {**info, "success": success}
+        return self._observe() if observe else None, float(reward), False, truncated, {**info, "success": success}
 
     def render(self) -> np.ndarray:
         return self.render_rgb()

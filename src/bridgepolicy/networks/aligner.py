@@ -16,11 +16,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from bridgepolicy.configs import Range, validate
 from bridgepolicy.networks.encoders import max_over_points, mlp
 
 FUSIONS = ("cross_attention", "concat")
@@ -32,6 +34,11 @@ class AlignerConfig:
     point_hidden: tuple[int, ...] = (64, 64)
     state_hidden: tuple[int, ...] = (64,)
     n_state_tokens: int = 8
+
+    LIMITS: ClassVar[dict[str, Range]] = {"n_state_tokens": Range(1)}
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 class SemanticAligner(nn.Module):

@@ -6,9 +6,12 @@ Shapes: point cloud (B, N, 3) -> (B, out_dim); state (B, Ds) -> (B, state_out_di
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import nn
+
+from bridgepolicy.configs import Range, validate
 
 
 @dataclass
@@ -19,6 +22,14 @@ class EncoderConfig:
     point_out: int = 64
     state_hidden: tuple[int, ...] = (64,)
     state_out: int = 64
+
+    LIMITS: ClassVar[dict[str, Range]] = {"point_out": Range(1), "state_out": Range(1)}
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if min((*self.point_hidden, *self.state_hidden), default=0) < 1 or not self.point_hidden:
+            raise ValueError(f"point_hidden and state_hidden must be positive layer widths, got {self.point_hidden} "
+                             f"and {self.state_hidden}")
 
 
 def mlp(dims: list[int], layer_norm: bool = False, final_activation: bool = False) -> nn.Sequential:

@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import nn
+
+from bridgepolicy.configs import Range, validate
 
 
 @dataclass
@@ -22,6 +25,14 @@ class UNetConfig:
     n_groups: int = 8
     step_embed_dim: int = 128
     n_res_blocks: int = 2
+
+    LIMITS: ClassVar[dict[str, Range]] = {"kernel_size": Range(1), "n_groups": Range(1), "step_embed_dim": Range(4),
+                                          "n_res_blocks": Range(1)}
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if not self.down_dims or min(self.down_dims) < 1:
+            raise ValueError(f"down_dims must be one or more positive channel counts, got {self.down_dims}")
 
 
 # Named sizes. `paper` is DP3's network as used by the paper (about 255M parameters with DP3's

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from bridgepolicy.configs import from_dict
-from bridgepolicy.policies.base import Policy, PolicyConfig, load_policy, policy_types
+from bridgepolicy.policies.base import NonFiniteActionError, Policy, PolicyConfig, load_policy, policy_types
 from bridgepolicy.policies.bridge import BridgeConfig, BridgePolicy
 from bridgepolicy.policies.diffusion import DiffusionConfig, DiffusionPolicy
 from bridgepolicy.policies.flow import FlowConfig, FlowPolicy
@@ -33,6 +33,7 @@ def make_policy(head: str, config: PolicyConfig | None = None, **overrides: Any)
 
 __all__ = [
     "POLICIES", "Policy", "PolicyConfig", "BridgeConfig", "BridgePolicy", "DiffusionConfig", "DiffusionPolicy",
-    "FlowConfig", "FlowPolicy", "RegressionConfig", "RegressionPolicy", "load_policy", "make_config",
+    "FlowConfig", "FlowPolicy", "NonFiniteActionError", "RegressionConfig", "RegressionPolicy", "load_policy",
+    "make_config",
     "make_policy", "policy_types",
 ]

@@ -31,7 +31,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from bridgepolicy.configs import check_choice, from_dict, to_dict
+from bridgepolicy.configs import Range, from_dict, read_json, to_dict, validate
 from bridgepolicy.control import ActionChunker
 from bridgepolicy.keys import ACTION, POINT_CLOUD, STATE
 from bridgepolicy.networks.encoders import EncoderConfig, ObservationEncoder
@@ -39,6 +39,10 @@ from bridgepolicy.networks.unet import UNET_PRESETS, ConditionalUnet1D, UNetConf
 from bridgepolicy.normalize import MinMaxNormalizer
 
 CONFIG_NAME, WEIGHTS_NAME = "config.json", "model.safetensors"
+
+
+class NonFiniteActionError(RuntimeError):
+    """A policy computed NaN or inf actions; they are never returned."""
 FEW_POINTS_POLICIES = ("resample", "error")
 
 
@@ -70,18 +74,25 @@ class PolicyConfig:
     """A cloud with fewer than n_points points: "resample" repeats its points cyclically up to n_points
     (exactly neutral for the max-pooled encoders) and warns once; "error" refuses it."""
 
-    # value checks of the subclasses' fields: name -> allowed values
+    input_limit: float = 10.0
+    """At inference, an input value whose normalised magnitude exceeds this is refused with an error that
+    names it (the training data spans [-1, 1]; 10 is 4.5 training ranges past its edge: a sensor glitch, a
+    unit mix-up, another robot's data). Values out of range by less are used as they are (the networks
+    extrapolate). 0 turns the check off."""
+
+    # value checks (``configs.validate``), extended by the heads: name -> allowed values, name -> Range
     CHOICES: ClassVar[dict[str, tuple]] = {"few_points": FEW_POINTS_POLICIES}
+    LIMITS: ClassVar[dict[str, Range]] = {
+        "state_dim": Range(1), "action_dim": Range(1), "n_points": Range(1), "point_channels": Range(1),
+        "horizon": Range(1), "n_obs_steps": Range(1), "n_action_steps": Range(1), "input_limit": Range(0),
+    }
 
     def __post_init__(self) -> None:
         if isinstance(self.unet, str):
             if self.unet not in UNET_PRESETS:
                 raise ValueError(f"unknown U-Net preset {self.unet!r}; expected one of {list(UNET_PRESETS)}")
             self.unet = dataclasses.replace(UNET_PRESETS[self.unet])
-        for name, choices in self.CHOICES.items():
-            check_choice(name, getattr(self, name), choices)
-        if self.n_obs_steps < 1 or self.n_action_steps < 1:
-            raise ValueError("n_obs_steps and n_action_steps must be at least 1")
+        validate(self)
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
             raise ValueError(
                 f"n_obs_steps - 1 + n_action_steps = {self.n_obs_steps - 1 + self.n_action_steps} "
@@ -168,11 +179,40 @@ class Policy(nn.Module):
     def predict_action_chunk(
         self, obs: dict[str, Any], generator: torch.Generator | None = None
     ) -> torch.Tensor:
-        """obs with stacked steps (B, To, ...) -> action chunk (B, H, Da) in the data's units."""
+        """obs with stacked steps (B, To, ...) -> action chunk (B, H, Da) in the data's units.
+
+        Raises ValueError for an input value far outside the training range (``config.input_limit``) and
+        NonFiniteActionError if the chunk holds NaN or inf all the same: no such action leaves."""
         prepared = self._prepare_obs(obs, stacked=True)
+        self._check_input_range(prepared)
         cond = self.encoder(prepared["point_cloud"], prepared["state"])
-        chunk = self.generate(cond, prepared, generator)
-        return self.normalizer.unnormalize("action", chunk)
+        chunk = self.normalizer.unnormalize("action", self.generate(cond, prepared, generator))
+        if not torch.isfinite(chunk).all():
+            bad = int((~torch.isfinite(chunk)).sum())
+            raise NonFiniteActionError(
+                f"the {self.name} policy produced {bad} NaN or inf action values from finite inputs inside its "
+                f"input limit ({self.config.input_limit:g} in normalised units); its weights may be damaged: "
+                "check the checkpoint (load_policy) or retrain")
+        return chunk
+
+    def _check_input_range(self, prepared: dict[str, torch.Tensor]) -> None:
+        """Refuse a normalised input whose magnitude exceeds ``config.input_limit``, naming the key, the
+        channel, the value and the training range."""
+        limit = self.config.input_limit
+        if not limit:
+            return
+        for name, key in (("state", STATE), ("point_cloud", POINT_CLOUD)):
+            x = prepared[name]
+            worst = x.abs().reshape(-1, x.shape[-1]).amax(0)  # per channel
+            if bool((worst > limit).any()):
+                ch = int(worst.argmax())
+                lo, hi = (float(getattr(self.normalizer, f"{name}_{end}")[ch]) for end in ("min", "max"))
+                raw = self.normalizer.unnormalize(name, x)[..., ch].reshape(-1)
+                value = float(raw[(x[..., ch].reshape(-1)).abs().argmax()])
+                raise ValueError(
+                    f"{key!r} channel {ch} is {value:.6g}, far outside the training range [{lo:.6g}, {hi:.6g}] "
+                    f"({float(worst[ch]):.3g} in normalised units, the limit is {limit:g}): a sensor glitch or "
+                    "data in other units? (PolicyConfig.input_limit sets the limit; 0 turns the check off)")
 
     @torch.inference_mode()
     def select_action(self, obs: dict[str, Any], generator: torch.Generator | None = None) -> torch.Tensor:
@@ -221,7 +261,9 @@ class Policy(nn.Module):
         for p in (cfg_path, weights_path):
             if not p.is_file():
                 raise FileNotFoundError(f"{directory} is not a policy checkpoint: {p.name} is missing")
-        raw = json.loads(cfg_path.read_text())
+        raw = read_json(cfg_path)
+        if not isinstance(raw, dict):
+            raise ValueError(f"{cfg_path} must hold a JSON object (the policy's config), got {type(raw).__name__}")
         head = raw.pop("type", None)
         if head not in _REGISTRY:
             raise ValueError(f"{cfg_path}: unknown policy type {head!r}; expected one of {sorted(_REGISTRY)}")
@@ -232,7 +274,11 @@ class Policy(nn.Module):
                 f"bridgepolicy.policies.load_policy or {target.__name__}.from_pretrained"
             )
         policy = target(from_dict(target.config_class, raw))
-        state = load_file(str(weights_path), device=str(map_location))
+        try:
+            state = load_file(str(weights_path), device=str(map_location))
+        except Exception as e:  # a truncated or damaged file (safetensors' own error type)
+            raise ValueError(f"{weights_path} cannot be read ({e}): the file is damaged or incomplete; copy it again "
+                             "or use another checkpoint") from None
         try:
             policy.load_state_dict(state, strict=True)
         except RuntimeError as e:

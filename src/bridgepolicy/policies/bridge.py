@@ -11,6 +11,7 @@ import torch.nn.functional as F
 
 from bridgepolicy import unidb
 from bridgepolicy.networks.aligner import AlignerConfig, SemanticAligner, alignment_loss
+from bridgepolicy.configs import Range
 from bridgepolicy.policies.base import Policy, PolicyConfig
 
 
@@ -31,6 +32,11 @@ class BridgeConfig(PolicyConfig):
     aligner: AlignerConfig = field(default_factory=AlignerConfig)
 
     CHOICES: ClassVar[dict[str, tuple]] = {**PolicyConfig.CHOICES, "loss": ("l1", "l2")}
+    LIMITS: ClassVar[dict[str, Range]] = {
+        **PolicyConfig.LIMITS, "T": Range(1), "lam": Range(0, open_low=True), "gamma": Range(0, open_low=True),
+        "eps": Range(0, open_low=True), "nfe": Range(1), "alpha": Range(0), "clip_tau": Range(0, open_low=True),
+        "freeze_aligner_at": Range(0, 1),
+    }
 
 
 class BridgePolicy(Policy):

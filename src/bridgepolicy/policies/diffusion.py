@@ -7,11 +7,13 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
 from diffusers import DDIMScheduler
 
+from bridgepolicy.configs import Range
 from bridgepolicy.policies.base import Policy, PolicyConfig
 
 
@@ -22,6 +24,9 @@ class DiffusionConfig(PolicyConfig):
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample: bool = True
     prediction_type: str = "sample"
+
+    LIMITS: ClassVar[dict[str, Range]] = {**PolicyConfig.LIMITS, "num_train_timesteps": Range(1),
+                                          "num_inference_steps": Range(1)}
 
 
 class DiffusionPolicy(Policy):

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
 from bridgepolicy.consistency_fm import consistency_fm_loss, sample_euler
+from bridgepolicy.configs import Range
 from bridgepolicy.policies.base import Policy, PolicyConfig
 
 
@@ -19,6 +21,10 @@ class FlowConfig(PolicyConfig):
     nfe: int = 1
     target_grad: bool = False  # True: gradient through the r-branch, as in FlowPolicy's code
     time_scale: float = 100.0  # t in [0, 1] is embedded as t * time_scale, like the other heads' steps
+
+    LIMITS: ClassVar[dict[str, Range]] = {**PolicyConfig.LIMITS, "eps": Range(0, 1, open_high=True),
+                                          "delta": Range(0, open_low=True), "num_segments": Range(1),
+                                          "alpha": Range(0), "nfe": Range(1)}
 
 
 class FlowPolicy(Policy):

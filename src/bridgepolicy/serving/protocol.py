@@ -166,7 +166,11 @@ def parse(message: bytes | str, policy: Policy, max_message_bytes: int, max_batc
 
 def action_reply(chunk: np.ndarray, request: Request, low: np.ndarray, high: np.ndarray,
                  timing: dict[str, float]) -> dict[str, Any]:
-    """The reply to an inference: the chunk (clipped to [low, high] unless the request said not to)."""
+    """The reply to an inference: the chunk (clipped to [low, high] unless the request said not to). A chunk
+    with NaN or inf is refused here too (the policy already refuses to return one)."""
+    if not np.isfinite(chunk).all():
+        raise ValueError(f"the policy returned {int((~np.isfinite(chunk)).sum())} NaN or inf action values; "
+                         "no action is sent")
     n_clipped = 0
     if request.clip:
         clipped = np.clip(chunk, low, high)

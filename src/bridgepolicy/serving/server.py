@@ -18,11 +18,12 @@ import signal
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 import torch
 
+from bridgepolicy.configs import Range, validate
 from bridgepolicy.keys import POINT_CLOUD, STATE
 from bridgepolicy.policies.base import Policy
 from bridgepolicy.serving.protocol import (
@@ -40,6 +41,12 @@ class ServerConfig:
     max_batch: int = 64
     warmup: int = 0  # inferences run at start so the first real request is not slow
     log_every: int = 100  # log the latency percentiles every this many requests (0: never)
+
+    LIMITS: ClassVar[dict[str, Range]] = {"port": Range(0, 65535), "max_message_bytes": Range(1),
+                                          "max_batch": Range(1), "warmup": Range(0), "log_every": Range(0)}
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 class LatencyStats:

@@ -1,0 +1,110 @@
+"""Does the fast path give cpu8's results? Its cells (suite ``cpu8-fast``: cpu8's seed-0 cells of BridgePolicy and
+DP3 on ``bench.FAST_PATH``) against the same cells of cpu8, made in float32, pair by pair.
+
+    .venv/bin/bridgepolicy bench --suite cpu8-fast        # 16 cells, two at a time on two cores
+    .venv/bin/python benchmarks/equivalence.py [--out docs/performance.md]
+
+The fast path passes when the mean of the paired differences in final success (fast - float32) lies within
++-0.05 and every fast cell's final success lies within the 95% Wilson interval of its float32 cell's 20
+episodes. Writes the section "## The fast path against float32" of ``--out`` (the rest is kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from pathlib import Path
+
+from scipy import stats
+
+from bridgepolicy.bench import CellCosts, get_suite, load_results
+from bridgepolicy.evaluate import wilson_interval
+
+sys.path.insert(0, str(Path(__file__).parent))
+from doc_sections import replace_section  # noqa: E402
+
+HEADING = "## The fast path against float32"
+MARGIN = 0.05  # the largest mean paired difference that counts as the same results
+
+
+def pairs(results: Path) -> list[tuple[dict, dict]]:
+    """(float32 record, fast record) for every cell of cpu8-fast that is done, in the suite's order."""
+    fast_suite = get_suite("cpu8-fast")
+    ref = {(r["task"], r["method"], r["seed"]): r for r in load_results(results / "cpu8")}
+    fast = {(r["task"], r["method"], r["seed"]): r for r in load_results(results / fast_suite.name)}
+    keys = [(t, m, s) for s in fast_suite.seeds for t in fast_suite.tasks for m in fast_suite.methods]
+    missing = [k for k in keys if k in fast and k not in ref]
+    if missing:
+        raise SystemExit(f"cpu8 has no float32 cell for {missing[0]}: the comparison needs both")
+    matched = [(ref[k], fast[k]) for k in keys if k in fast]
+    for a, b in matched:
+        if a["dataset"]["sha256"] != b["dataset"]["sha256"]:
+            raise SystemExit(f"{a['task']}: the fast cell trained on other demonstrations ({b['dataset']['sha256']}) "
+                             f"than cpu8's ({a['dataset']['sha256']}): they are not comparable")
+    return matched
+
+
+def section(matched: list[tuple[dict, dict]], n_cells: int) -> str:
+    rows, diffs, outside = [], [], []
+    for ref, fast in matched:
+        n = ref["config"]["eval"]["episodes"]
+        lo, hi = wilson_interval(round(ref["final_success_rate"] * n), n)
+        d = fast["final_success_rate"] - ref["final_success_rate"]
+        inside = lo - 1e-9 <= fast["final_success_rate"] <= hi + 1e-9
+        diffs.append(d)
+        if not inside:
+            outside.append(f"{ref['task']} {ref['method']}")
+        rows.append(f"| {ref['task']} | {ref['method']} | {ref['final_success_rate']:.2f} | [{lo:.2f}, {hi:.2f}] | "
+                    f"{fast['final_success_rate']:.2f} | {d:+.2f} | {'yes' if inside else '**no**'} | "
+                    f"{ref['best5_success_rate']:.2f} | {fast['best5_success_rate']:.2f} |")
+    mean = statistics.fmean(diffs)
+    if len(diffs) > 1:
+        half = stats.t.ppf(0.975, len(diffs) - 1) * statistics.stdev(diffs) / len(diffs) ** 0.5
+        interval = f", 95% interval [{mean - half:+.3f}, {mean + half:+.3f}] (t over the {len(diffs)} pairs)"
+    else:
+        interval = ""
+    passed = abs(mean) <= MARGIN and not outside and len(matched) == n_cells
+    verdict = ("**The fast path passes**" if passed else
+               "**Not yet decided**" if len(matched) < n_cells and abs(mean) <= MARGIN and not outside else
+               "**The fast path fails**")
+    fasts = [f for _, f in matched]
+    at_once = CellCosts.of(fasts).cells_at_once
+    lines = [
+        f"Made by `.venv/bin/bridgepolicy bench --suite cpu8-fast` ({len(matched)} of {n_cells} cells done) and "
+        "`.venv/bin/python benchmarks/equivalence.py`: cpu8's seed-0 cells of BridgePolicy and DP3 trained again on "
+        f"the fast path ({fasts[0]['config']['precision']}, fused AdamW {fasts[0]['config']['fused_adamw']}, "
+        f"{fasts[0]['config']['threads']} thread per cell, {at_once} cells at a time), each against the same cell "
+        "of cpu8 (float32, two threads, one cell at a time; the same data, seed and evaluation episodes). The float32 "
+        "cell's interval is the 95% Wilson interval of its 20 final episodes.",
+        "",
+        "| task | method | float32 final | its 95% interval | fast final | fast - float32 | inside | float32 best5 | fast best5 |",
+        "|---|---|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+        f"Mean paired difference in final success (fast - float32): {mean:+.3f}{interval}; the margin is "
+        f"+-{MARGIN}. Fast cells outside their float32 cell's interval: {', '.join(outside) or 'none'}. {verdict}.",
+        "",
+        "What the paths cost is measured side by side on one day under \"A benchmark cell\"; these cells' own "
+        "seconds are not a timing (the machine did other work while they ran).",
+    ]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--results", default="benchmarks/results", help="the folder holding cpu8/ and cpu8-fast/")
+    ap.add_argument("--out", default="docs/performance.md")
+    args = ap.parse_args()
+    suite = get_suite("cpu8-fast")
+    matched = pairs(Path(args.results))
+    if not matched:
+        raise SystemExit("no cell of cpu8-fast is done yet: run `bridgepolicy bench --suite cpu8-fast` first")
+    body = section(matched, len(suite.tasks) * len(suite.methods) * len(suite.seeds))
+    print(body)
+    replace_section(args.out, HEADING, body)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
