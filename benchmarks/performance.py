@@ -54,15 +54,24 @@ def timed(fn, reps: int, warmup: int = 2) -> float:
 def timed_pair(fa, fb, reps: int, warmup: int = 2) -> tuple[float, float, float]:
     """Median seconds of fa() and of fb(), called alternately so that drift in the machine's speed hits
     both alike, and the median of the per-repetition ratio fa / fb."""
+    t = timed_alternately({"a": fa, "b": fb}, reps, warmup)
+    ta, tb = np.array(t["a"]), np.array(t["b"])
+    return float(np.median(ta)), float(np.median(tb)), float(np.median(ta / tb))
+
+
+def timed_alternately(fns: dict, reps: int, warmup: int = 2) -> dict[str, list[float]]:
+    """Seconds of each fn() per repetition, the fns called in turn within every repetition so that drift in
+    the machine's speed hits all alike."""
     for _ in range(warmup):
-        fa(), fb()
-    ta, tb = [], []
+        for f in fns.values():
+            f()
+    times: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(reps):
-        for f, t in ((fa, ta), (fb, tb)):
+        for k, f in fns.items():
             t0 = clock()
             f()
-            t.append(clock() - t0)
-    return float(np.median(ta)), float(np.median(tb)), float(np.median(np.array(ta) / np.array(tb)))
+            times[k].append(clock() - t0)
+    return times
 
 
 def fake_obs(B: int, n_points: int, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -192,8 +201,8 @@ def synthetic_windows(n_points: int):
 
 
 def bf16_section(presets: list[str], n_points: int, batch: int) -> str:
-    """The point encoder alone, then a whole training step (forward + backward + AdamW, as train.py runs it
-    with precision="bf16": forward and loss under autocast, float32 weights), in float32 and bfloat16."""
+    """The point encoder alone, then a whole training step (forward + backward + AdamW, as train.py runs it:
+    forward and loss under autocast, float32 weights) in float32, bf16 and bf16-encoders."""
     from bridgepolicy.networks.encoders import ObservationEncoder
 
     torch.manual_seed(0)
@@ -213,8 +222,10 @@ def bf16_section(presets: list[str], n_points: int, batch: int) -> str:
              "Each pair is timed alternately in one loop; the speed-up is the median of the per-repetition "
              f"ratios. This section alone: `.venv/bin/python benchmarks/performance.py --bf16-only{_device_flag()} --presets "
              f"{' '.join(presets)} --points {n_points}`.", "",
-             f"A whole training step at batch {batch} (`--set precision=bf16`):", "",
-             "| U-Net | head | float32 step ms | bf16 step ms | speed-up |", "|---|---|---|---|---|"]
+             f"A whole training step at batch {batch}, the three precisions timed alternately (`--set precision=...`; "
+             "bf16-encoders keeps the U-Net in float32):", "",
+             "| U-Net | head | fp32 step ms | bf16 step ms | bf16-encoders step ms | bf16 speed-up | bf16-encoders speed-up |",
+             "|---|---|---|---|---|---|---|"]
     b = synthetic_windows(n_points).batch(np.arange(batch))
     for preset in presets:
         reps = 3 if preset == "paper" else 10
@@ -222,9 +233,15 @@ def bf16_section(presets: list[str], n_points: int, batch: int) -> str:
             p = policy_for(head, preset, n_points).train()
             opt = torch.optim.AdamW(p.parameters(), lr=1e-4)
 
-            f32, bf16, ratio = timed_pair(lambda: train_step(p, opt, b), lambda: train_step(p, opt, b, bf16=True),
-                                          reps)
-            lines.append(f"| {preset} | {head} | {f32 * 1e3:.0f} | {bf16 * 1e3:.0f} | {ratio:.2f}x |")
+            def step(precision: str) -> None:
+                p.unet.autocast = precision != "bf16-encoders"  # what train() sets for the precision
+                train_step(p, opt, b, bf16=precision != "fp32")
+
+            t = timed_alternately({m: (lambda m=m: step(m)) for m in ("fp32", "bf16", "bf16-encoders")}, reps)
+            med = {m: float(np.median(v)) * 1e3 for m, v in t.items()}
+            up = {m: float(np.median(np.array(t["fp32"]) / np.array(t[m]))) for m in ("bf16", "bf16-encoders")}
+            lines.append(f"| {preset} | {head} | {med['fp32']:.0f} | {med['bf16']:.0f} | {med['bf16-encoders']:.0f} | "
+                         f"{up['bf16']:.2f}x | {up['bf16-encoders']:.2f}x |")
             print(lines[-1], flush=True)
     return "\n".join(lines)
 

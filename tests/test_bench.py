@@ -129,27 +129,35 @@ def test_cells_run_side_by_side_give_the_records_of_one_at_a_time_and_a_failed_c
     from safetensors.torch import load_file
 
     side, alone = tmp_path / "side", tmp_path / "alone"
-    cell = "reach__BridgePolicy__seed0"
-    # two cells in two worker processes: the fp16 one is refused at once, the fp32 one runs to the end
-    assert main(["bench", "--suite", "smoke", "--root", str(side), "--cell", cell, "--sweep", "precision=fp32,fp16",
+    cell, tag = "reach__BridgePolicy__seed0", "__policy.horizon=8"
+    # two cells in two worker processes: horizon 7 fails at its first step (the smoke U-Net halves the
+    # horizon once), horizon 8 runs to the end
+    assert main(["bench", "--suite", "smoke", "--root", str(side), "--cell", cell, "--sweep", "policy.horizon=8,7",
                  "--jobs", "2"]) == 2
     err = capsys.readouterr().err
-    assert re.search(r"error: bench smoke: 1 cell\(s\) failed(.|\n)*__precision=fp16:(.|\n)*precision must be one of", err)
-    assert [f.name for f in (side / "results" / "smoke").glob("*.json")] == [f"{cell}__precision=fp32.json"]
+    assert re.search(r"error: bench smoke: 1 cell\(s\) failed; the others are saved(.|\n)*horizon=7:(.|\n)*"
+                     r"horizon 7 must be divisible by 2\*\*1", err)
+    assert [f.name for f in (side / "results" / "smoke").glob("*.json")] == [f"{cell}{tag}.json"]
     alone.mkdir()
     (alone / "data").symlink_to(side / "data")  # the same demonstrations, not collected again
-    assert main(["bench", "--suite", "smoke", "--root", str(alone), "--cell", cell, "--sweep", "precision=fp32"]) == 0
+    assert main(["bench", "--suite", "smoke", "--root", str(alone), "--cell", cell, "--sweep", "policy.horizon=8"]) == 0
     recs = {}
     for root, at_once in ((side, 2), (alone, 1)):
-        rec = json.loads((root / "results" / "smoke" / f"{cell}__precision=fp32.json").read_text())
+        rec = json.loads((root / "results" / "smoke" / f"{cell}{tag}.json").read_text())
         assert rec["machine"]["cells_at_once"] == at_once and rec["machine"]["threads"] == rec["config"]["threads"]
         recs[root] = rec
-        weights = load_file(root / "runs" / "smoke" / f"{cell}__precision=fp32" / "policy" / "model.safetensors")
-        recs[root]["weights"] = weights
+        rec["weights"] = load_file(root / "runs" / "smoke" / f"{cell}{tag}" / "policy" / "model.safetensors")
     a, b = recs[side], recs[alone]
     assert a["final_success_rate"] == b["final_success_rate"] and a["evaluations"] == b["evaluations"]
     assert a["weights"].keys() == b["weights"].keys()
     assert all(torch.equal(a["weights"][k], b["weights"][k]) for k in a["weights"])  # bit for bit
+
+
+def test_a_bad_value_in_a_suite_or_its_sweep_is_refused_before_any_cell_runs(tmp_path, capsys):
+    for sweep in ("precision=fp32,fp16", "policy.nfe=0"):
+        assert main(["bench", "--suite", "smoke", "--root", str(tmp_path), "--sweep", sweep]) == 2
+        assert "must be" in capsys.readouterr().err
+    assert not (tmp_path / "data").exists() and not (tmp_path / "runs").exists()
 
 
 def test_results_from_two_machines_merge_into_one_report(tmp_path):

@@ -272,6 +272,20 @@ def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_d
     return record
 
 
+def check_configs(suite: Suite, todo: list[Cell]) -> None:
+    """Build every cell's training and policy config, so that a bad value in the suite or its sweep is
+    refused (with its cell) before any data is collected or any cell runs."""
+    from bridgepolicy.policies import make_config
+
+    for cell in todo:
+        try:
+            config = cell_config(suite, cell)
+            make_config(config.head, **config.policy)
+        except (ValueError, KeyError, TypeError) as e:
+            text = e.args[0] if isinstance(e, KeyError) and e.args else e
+            raise ValueError(f"cell {cell.id}: {text}") from None
+
+
 def default_jobs(suite: Suite, todo: list[Cell]) -> int:
     """How many cells run at once by default: as many as the cores hold at the cells' ``threads`` (one at a
     time for cells that take every core, as cpu8's do)."""
@@ -293,6 +307,7 @@ def run_suite(
     chosen = shard(only(cells(suite, sweep), cell_ids), shard_spec)
     todo = [c for c in chosen if not result_path(results_dir, c).exists()]
     todo = todo[:limit] if limit else todo
+    check_configs(suite, todo)
     jobs = min(jobs or default_jobs(suite, todo), max(len(todo), 1))
     if jobs < 1:
         raise ValueError(f"jobs must be at least 1, got {jobs}")

@@ -182,7 +182,7 @@ def read_dp3(source: Path, keep_images: bool = False) -> tuple[list[dict], dict]
         arrays.update({k: data[k] for k in ("img", "depth") if k in data})
     check_complete(source, "meta/episode_ends", root["meta/episode_ends"])
     for k, a in arrays.items():  # a missing chunk would read as zeros
-        check_complete(source, f"data/{k if k != 'state' else state_key}", a)
+        check_complete(source, f"data/{k if k != 'state' else state_key}", a, strict=k in ("point_cloud", "state", "action"))
     ends = np.asarray(root["meta/episode_ends"][:]).astype(np.int64)
     lengths = {k: a.shape[0] for k, a in arrays.items()}
     if len(set(lengths.values())) != 1 or ends.ndim != 1 or len(ends) == 0 or ends[-1] != lengths["action"] \

@@ -191,7 +191,7 @@ def load_dataset(path: str | os.PathLike, keys: Iterable[str] | None = None) -> 
     wanted = list(keys) if keys is not None else [k for k in (*REQUIRED, *OPTIONAL) if f"data/{k}" in members]
     names = [f"data/{k}" for k in wanted] + ["meta/episode_ends"]
     for name in names:  # a chunk missing from the store would read as its fill value: refuse instead
-        check_complete(path, name, root[name])
+        check_complete(path, name, root[name], strict=name.removeprefix("data/") not in OPTIONAL)
     try:
         arrays = {name: np.asarray(root[name][:]) for name in names}
     except Exception as e:
@@ -205,9 +205,10 @@ def load_dataset(path: str | os.PathLike, keys: Iterable[str] | None = None) -> 
     return Demonstrations(data, ends, dict(root.attrs))
 
 
-def check_complete(path: Path, name: str, array) -> None:
+def check_complete(path: Path, name: str, array, strict: bool = True) -> None:
     """Refuse an array that lacks chunks (an interrupted copy or sync): zarr would read them as the fill
-    value, all zeros, without a word. Names the missing chunks when the store is a folder."""
+    value, all zeros, without a word. Names the missing chunks when the store is a folder. ``strict=False``
+    (images and depth, where a store written by zarr's defaults leaves all-zero chunks out) warns instead."""
     if array.nchunks_initialized == array.nchunks:
         return
     grid = [range(-(-n // c)) for n, c in zip(array.shape, array.chunks)]
@@ -216,6 +217,10 @@ def check_complete(path: Path, name: str, array) -> None:
     expected = [separator.join(map(str, idx)) for idx in np.ndindex(*[len(g) for g in grid])]
     missing = [k for k in expected if k not in present and not (path / name / k).exists()]
     shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+    if not strict:
+        warnings.warn(f"{path}: {name} has no stored chunk {shown or ''} of {array.nchunks}: read as zeros (all-zero "
+                      "chunks that the writer left out, or a damaged copy)", stacklevel=3)
+        return
     raise DatasetError(f"{path}: {name} is missing {array.nchunks - array.nchunks_initialized} of its {array.nchunks} "
                        f"chunks ({shown or 'in its store'}); they would read as zeros. Copy the dataset again "
                        "or collect it anew")
