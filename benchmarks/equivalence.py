@@ -19,6 +19,7 @@ from pathlib import Path
 from scipy import stats
 
 from bridgepolicy.bench import CellCosts, get_suite, load_results
+from bridgepolicy.bench_report import dataset_fingerprints
 from bridgepolicy.evaluate import wilson_interval
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -38,10 +39,12 @@ def pairs(results: Path) -> list[tuple[dict, dict]]:
     if missing:
         raise SystemExit(f"cpu8 has no float32 cell for {missing[0]}: the comparison needs both")
     matched = [(ref[k], fast[k]) for k in keys if k in fast]
-    for a, b in matched:
-        if a["dataset"]["sha256"] != b["dataset"]["sha256"]:
-            raise SystemExit(f"{a['task']}: the fast cell trained on other demonstrations ({b['dataset']['sha256']}) "
-                             f"than cpu8's ({a['dataset']['sha256']}): they are not comparable")
+    known = dataset_fingerprints(list(ref.values()))  # each task's, from the cpu8 cells that record one
+    for _, b in matched:
+        theirs, ours = known.get(b["task"]), b["dataset"].get("sha256")
+        if theirs is None or ours != theirs:
+            raise SystemExit(f"{b['task']}: the fast cell's demonstrations ({ours}) are not known to be cpu8's "
+                             f"({theirs}): the cells are not comparable")
     return matched
 
 
@@ -66,14 +69,15 @@ def section(matched: list[tuple[dict, dict]], n_cells: int) -> str:
         interval = ""
     passed = abs(mean) <= MARGIN and not outside and len(matched) == n_cells
     verdict = ("**The fast path passes**" if passed else
-               "**Not yet decided**" if len(matched) < n_cells and abs(mean) <= MARGIN and not outside else
+               f"**Not yet decided**: {n_cells - len(matched)} cells to go" if len(matched) < n_cells and
+               abs(mean) <= MARGIN and not outside else
                "**The fast path fails**")
     fasts = [f for _, f in matched]
     at_once = CellCosts.of(fasts).cells_at_once
     lines = [
         f"Made by `.venv/bin/bridgepolicy bench --suite cpu8-fast` ({len(matched)} of {n_cells} cells done) and "
         "`.venv/bin/python benchmarks/equivalence.py`: cpu8's seed-0 cells of BridgePolicy and DP3 trained again on "
-        f"the fast path ({fasts[0]['config']['precision']}, fused AdamW {fasts[0]['config']['fused_adamw']}, "
+        f"the fast path ({fasts[0]['config']['precision']}, {'fused' if fasts[0]['config']['fused_adamw'] else 'looped'} AdamW, "
         f"{fasts[0]['config']['threads']} thread per cell, {at_once} cells at a time), each against the same cell "
         "of cpu8 (float32, two threads, one cell at a time; the same data, seed and evaluation episodes). The float32 "
         "cell's interval is the 95% Wilson interval of its 20 final episodes.",
