@@ -50,7 +50,8 @@ def test_a_port_in_use_is_one_line_and_debug_shows_the_traceback(checkpoint, cap
     try:
         assert main(["serve", str(checkpoint), "--warmup", "0", "--port", str(port)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert err[-1].startswith("bridgepolicy serve: error: ") and "address already in use" in err[-1].lower()
+        assert err[-1].startswith(f"bridgepolicy serve: error: [Errno 98] cannot listen on 127.0.0.1:{port}: ")
+        assert "address already in use" in err[-1].lower()
         with pytest.raises(OSError, match="(?i)address already in use"):
             main(["--debug", "serve", str(checkpoint), "--warmup", "0", "--port", str(port)])
     finally:

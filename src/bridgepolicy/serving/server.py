@@ -211,8 +211,12 @@ class PolicyServer:
         self._stop.clear()
         # Frames past the protocol's limit are still read up to a hard cap, so that they can be answered
         # with an error; beyond the cap the connection is closed (code 1009).
-        self._server = serve(self._connection, self.config.host, self.config.port,
-                             max_size=4 * self.config.max_message_bytes + 2**20, compression=None)
+        host, port = self.config.host, self.config.port
+        try:
+            self._server = serve(self._connection, host, port,
+                                 max_size=4 * self.config.max_message_bytes + 2**20, compression=None)
+        except OSError as e:  # a port in use, an address this machine does not have, a name it cannot resolve
+            raise OSError(e.errno, f"cannot listen on {host}:{port}: {e.strerror or e}") from None
         self._spawn(self._server.serve_forever, "policy-server")
         return self
 
