@@ -11,7 +11,7 @@ import zarr
 
 from bridgepolicy.cli import main
 from bridgepolicy.data.convert import CloudOptions, ConversionError, convert
-from bridgepolicy.data.dataset import load_dataset
+from bridgepolicy.data.dataset import DatasetError, load_dataset
 from bridgepolicy.train import preset, train
 
 LENGTHS = (7, 5, 9)  # three episodes
@@ -209,3 +209,16 @@ def test_convert_command_and_training_on_robot_data_without_a_simulator(tmp_path
     assert result.steps == 2 and result.final_eval is None
     assert result.policy.config.action_dim == 7 and result.policy.config.n_points == 32
     assert "records no simulator task" in capsys.readouterr().out
+
+
+def test_a_dp3_source_with_a_missing_chunk_or_a_lerobot_info_that_is_not_json_is_refused_naming_it(tmp_path):
+    write_dp3(tmp_path / "dp3.zarr", _episodes())
+    (tmp_path / "dp3.zarr" / "data" / "point_cloud" / "1.0.0").unlink()  # an interrupted copy
+    with pytest.raises(DatasetError, match=r"data/point_cloud is missing 1 of its 6 chunks \(1.0.0\)"):
+        convert("dp3", tmp_path / "dp3.zarr", tmp_path / "out.zarr")
+    assert not (tmp_path / "out.zarr").exists()
+    write_lerobot(tmp_path / "ds", _episodes(n_points=16, channels=3))
+    (tmp_path / "ds" / "meta" / "info.json").write_text('{"codebase_version": "v3.0",}')
+    with pytest.raises(ValueError, match=r"ds/meta/info.json is not valid JSON: Expecting property name enclosed in "
+                                         r"double quotes at line 1, column 29"):
+        convert("lerobot", tmp_path / "ds", tmp_path / "out.zarr")
