@@ -272,25 +272,27 @@ def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_d
     return record
 
 
-def check_configs(suite: Suite, todo: list[Cell]) -> None:
-    """Build every cell's training and policy config, so that a bad value in the suite or its sweep is
-    refused (with its cell) before any data is collected or any cell runs."""
+def check_configs(suite: Suite, todo: list[Cell]) -> list["TrainConfig"]:
+    """Every cell's training config, its policy config built too, so that a bad value in the suite or its
+    sweep is refused (with its cell) before any data is collected or any cell runs."""
     from bridgepolicy.policies import make_config
 
+    configs = []
     for cell in todo:
         try:
-            config = cell_config(suite, cell)
-            make_config(config.head, **config.policy)
+            configs.append(cell_config(suite, cell))
+            make_config(configs[-1].head, **configs[-1].policy)
         except (ValueError, KeyError, TypeError) as e:
             text = e.args[0] if isinstance(e, KeyError) and e.args else e
             raise ValueError(f"cell {cell.id}: {text}") from None
+    return configs
 
 
-def default_jobs(suite: Suite, todo: list[Cell]) -> int:
+def default_jobs(threads: list[int]) -> int:
     """How many cells run at once by default: as many as the cores hold at the cells' ``threads`` (one at a
     time for cells that take every core, as cpu8's do)."""
-    threads = min((cell_config(suite, c).threads for c in todo), default=0)
-    return max(1, (os.cpu_count() or 1) // threads) if threads else 1
+    fewest = min(threads, default=0)
+    return max(1, (os.cpu_count() or 1) // fewest) if fewest else 1
 
 
 def run_suite(
@@ -307,8 +309,8 @@ def run_suite(
     chosen = shard(only(cells(suite, sweep), cell_ids), shard_spec)
     todo = [c for c in chosen if not result_path(results_dir, c).exists()]
     todo = todo[:limit] if limit else todo
-    check_configs(suite, todo)
-    jobs = min(jobs or default_jobs(suite, todo), max(len(todo), 1))
+    threads = [c.threads for c in check_configs(suite, todo)]
+    jobs = min(jobs or default_jobs(threads), max(len(todo), 1))
     if jobs < 1:
         raise ValueError(f"jobs must be at least 1, got {jobs}")
     _git_commit()  # before the first cell: a commit made while the suite runs is not the code running
@@ -318,9 +320,9 @@ def run_suite(
                           minutes)
     for task in dict.fromkeys(c.task for c in todo):  # collected here, not by two workers at once
         dataset_for(suite, task, data_dir)
-    threads = max(cell_config(suite, c).threads for c in todo)
-    busy = f" ({jobs} x {threads} threads on {os.cpu_count()} cores: more threads than cores)" \
-        if threads and jobs * threads > (os.cpu_count() or 1) else ""
+    most = max(threads)
+    busy = f" ({jobs} x {most} threads on {os.cpu_count()} cores: more threads than cores)" \
+        if most and jobs * most > (os.cpu_count() or 1) else ""
     print(f"bench {suite.name}: {len(todo)} cells, {jobs} at a time{busy}", flush=True)
     done, failures = [], []
     job = functools.partial(_one_cell, suite, len(todo), results_dir, data_dir, work_dir, deadline, minutes, jobs)

@@ -252,9 +252,9 @@ def _run_held(out: Path) -> str | None:
     """What of a training run the folder holds, in words (None: nothing)."""
     if ckpts := complete_checkpoints(out):
         return f"checkpoints up to {ckpts[-1].name}"
-    if (out / "policy" / "config.json").is_file() or (out / "train_config.json").is_file():
-        return "a trained policy" if (out / "policy" / "config.json").is_file() else "a run's config"
-    return None
+    if (out / "policy" / "config.json").is_file():
+        return "a trained policy"
+    return "a run's config" if (out / "train_config.json").is_file() else None
 
 
 def _clear_run(out: Path) -> None:
