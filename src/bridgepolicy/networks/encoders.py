@@ -54,7 +54,7 @@ def max_over_points(point_mlp: nn.Sequential, points: torch.Tensor) -> torch.Ten
     gradient is the same (a channel whose maximum is not positive passes none either way). In float32 the
     pool is ``amax``, whose backward shares a tied maximum's gradient between the tied points; under bf16
     autocast (the fast path) it is ``max``, whose backward gives it to one of them and skips the equality
-    mask, the tie count and the division over the whole tensor (about 15% of a training step of the `cpu`
+    mask, the tie count and the division over the whole tensor (a sizeable share of a training step of the `cpu`
     preset). The gradients differ only where points tie for a channel's maximum: rare in float32, common in
     bfloat16, whose 8-bit mantissa rounds many points' features to the same value."""
     *body, last = point_mlp
