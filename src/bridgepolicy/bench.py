@@ -38,7 +38,13 @@ METHODS: dict[str, dict[str, Any]] = {
     "Simple DP3": {"head": "diffusion", "policy": {"unet": "simple"}},
     "FlowPolicy": {"head": "flow"},
     "Regression": {"head": "regression"},
+    # the paper's Table 5: DP3's head and the regression head with BridgePolicy's aligner (z_obs in the condition)
+    "DP3+aligner": {"head": "diffusion-aligned"},
+    "Regression+aligner": {"head": "regression-aligned"},
 }
+
+# Sweep keys that choose the demonstrations rather than the training config: the suite's fields of that name.
+DATA_KEYS = ("episodes", "n_points")
 
 
 @dataclass
@@ -52,8 +58,16 @@ class Suite:
     preset: str = "cpu"
     train: dict = field(default_factory=dict)  # TrainConfig overrides shared by every cell
     description: str = ""
-    kind: str = "table"  # "table": the paper's per-task tables; "curve": success against training steps
+    kind: str = "table"  # "table": the paper's per-task tables; "curve": success against training steps;
+    # "ablation": the axes of bridgepolicy.ablations
     budget_note: str = ""  # where the report points for the reason behind the budget
+    plan: tuple["Cell", ...] = ()  # the cells, when they are not tasks x methods x seeds
+    folder: str = ""  # results/FOLDER and runs/FOLDER (default: the name); suites that share cells share one
+    axes: tuple = ()  # an ablation suite's report: the axes (bridgepolicy.ablations.Axis) it has a table for
+
+    @property
+    def results_folder(self) -> str:
+        return self.folder or self.name
 
 
 PAPER_COMPARISON = ("BridgePolicy", "DP3", "Simple DP3", "FlowPolicy")  # the heads of the paper's Table 1
@@ -128,10 +142,18 @@ SUITES: dict[str, Suite] = {
 }
 
 
+def all_suites() -> dict[str, Suite]:
+    """These suites and the ablation axes' (``bridgepolicy.ablations``, which builds on this module)."""
+    from bridgepolicy import ablations
+
+    return {**SUITES, **ablations.SUITES}
+
+
 def get_suite(name: str) -> Suite:
-    if name not in SUITES:
-        raise ValueError(f"unknown suite {name!r}; expected one of {sorted(SUITES)}")
-    return SUITES[name]
+    suites = all_suites()
+    if name not in suites:
+        raise ValueError(f"unknown suite {name!r}; expected one of {sorted(suites)}")
+    return suites[name]
 
 
 @dataclass(frozen=True)
@@ -140,10 +162,19 @@ class Cell:
     method: str
     seed: int
     sweep: tuple[tuple[str, Any], ...] = ()
+    label: str = ""  # names the sweep in the id (``pick-place__BridgePolicy__seed0__concat``); default: k=v
+    eval_only: bool = False  # evaluates the trained policy of ``source`` with the sweep's policy values
 
     @property
     def id(self) -> str:
+        if self.label:
+            return f"{self.base_id}__{self.label}"
         return self.base_id + "".join(f"__{k}={v}" for k, v in self.sweep)
+
+    @property
+    def source(self) -> "Cell":
+        """The trained cell an evaluation-only cell evaluates (the same task, method and seed, unswept)."""
+        return Cell(self.task, self.method, self.seed)
 
     @property
     def base_id(self) -> str:
@@ -152,12 +183,14 @@ class Cell:
 
 
 def cells(suite: Suite, sweep: dict[str, list[Any]] | None = None) -> list[Cell]:
-    """Every cell of a suite, seed-major (a partial run holds whole comparisons of the first seeds);
-    ``sweep`` crosses them with config values."""
+    """Every cell of a suite: its ``plan``, or tasks x methods x seeds seed-major (a partial run holds whole
+    comparisons of the first seeds); ``sweep`` crosses them with config values."""
     grid: list[tuple[tuple[str, Any], ...]] = [()]
     for key, values in (sweep or {}).items():
         grid = [g + ((key, v),) for g in grid for v in values]
-    return [Cell(t, m, s, g) for s in suite.seeds for t in suite.tasks for m in suite.methods for g in grid]
+    base = list(suite.plan) or [Cell(t, m, s) for s in suite.seeds for t in suite.tasks for m in suite.methods]
+    return [dataclasses.replace(c, sweep=c.sweep + g, label="__".join([c.label, *(f"{k}={v}" for k, v in g)])
+                                if c.label else "") for c in base for g in grid]
 
 
 def only(all_cells: list[Cell], ids: list[str] | None) -> list[Cell]:
@@ -194,24 +227,43 @@ def _merge(base: dict, extra: dict) -> dict:
 
 
 def cell_overrides(suite: Suite, cell: Cell) -> dict[str, Any]:
+    if cell.method not in METHODS:
+        raise ValueError(f"unknown method {cell.method!r}; expected one of {sorted(METHODS)}")
     method = copy.deepcopy(METHODS[cell.method])
     overrides = _merge(suite.train, method)
     for key, value in cell.sweep:
-        set_dotted(overrides, key, value)
+        if key not in DATA_KEYS:
+            set_dotted(overrides, key, value)
     overrides["seed"] = cell.seed
     return overrides
 
 
-def dataset_for(suite: Suite, task: str, data_dir: Path) -> Path:
-    """The task's demonstrations, collected on first use (seeds 0, 1, ...; deterministic)."""
+def cell_data(suite: Suite, cell: Cell) -> tuple[int, int]:
+    """(demonstrations, points per cloud) of a cell: the suite's, or its sweep's ``episodes`` / ``n_points``."""
+    values = {"episodes": suite.episodes, "n_points": suite.n_points, **{k: v for k, v in cell.sweep if k in DATA_KEYS}}
+    for key, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{key} must be a whole number >= 1, got {value!r}")
+    return values["episodes"], values["n_points"]
+
+
+def dataset_for(suite: Suite, task: str, data_dir: Path, episodes: int | None = None, n_points: int | None = None
+                ) -> Path:
+    """The task's demonstrations (the suite's number and cloud size unless given), collected on first use
+    (seeds 0, 1, ...; deterministic, so a smaller set is the start of a larger one)."""
     from bridgepolicy.data.collect import CollectConfig, collect
     from bridgepolicy.envs.metaworld import MetaWorldConfig
 
-    path = data_dir / f"{task}_{suite.episodes}ep_{suite.n_points}pts.zarr"
+    episodes, n_points = episodes or suite.episodes, n_points or suite.n_points
+    path = data_dir / f"{task}_{episodes}ep_{n_points}pts.zarr"
     if not path.exists():
-        env = MetaWorldConfig(task=task, n_points=suite.n_points)
-        collect(CollectConfig(episodes=suite.episodes, env=env), out=path, progress=False)
+        env = MetaWorldConfig(task=task, n_points=n_points)
+        collect(CollectConfig(episodes=episodes, env=env), out=path, progress=False)
     return path
+
+
+def cell_dataset(suite: Suite, cell: Cell, data_dir: Path) -> Path:
+    return dataset_for(suite, cell.task, data_dir, *cell_data(suite, cell))
 
 
 def result_path(results_dir: Path, cell: Cell) -> Path:
@@ -226,30 +278,22 @@ def cell_config(suite: Suite, cell: Cell, data: Path | str = "", out: Path | str
     return preset(suite.preset, dataset=str(data), out=str(out), progress=False, **cell_overrides(suite, cell))
 
 
-def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_dir: Path, at_once: int = 1
-             ) -> dict[str, Any]:
-    """Train and evaluate one cell and write its result file; ``at_once`` is how many cells share the
-    machine meanwhile (recorded: a cell's seconds depend on it)."""
-    import torch
-
-    from bridgepolicy.data.dataset import load_dataset
+def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_dir: Path, at_once: int = 1,
+             write: bool = True) -> dict[str, Any]:
+    """Train and evaluate one cell and write its result file (unless ``write`` is False); ``at_once`` is how
+    many cells share the machine meanwhile (recorded: a cell's seconds depend on it). An evaluation-only
+    cell goes to ``run_eval_cell``."""
     from bridgepolicy.train import train
 
+    if cell.eval_only:
+        return run_eval_cell(suite, cell, results_dir, data_dir, work_dir, at_once)
     t0, started = time.perf_counter(), time.time()
-    data = dataset_for(suite, cell.task, data_dir)
+    data = cell_dataset(suite, cell, data_dir)
     config = cell_config(suite, cell, data, work_dir / cell.id)
     result = train(config, resume=True)
     summary = result.summary
     record = {
-        "suite": suite.name,
-        "cell": cell.id,
-        "task": cell.task,
-        "method": cell.method,
-        "seed": cell.seed,
-        "sweep": dict(cell.sweep),
-        "config": dataclasses.asdict(config),
-        "dataset": {"path": str(data), "episodes": suite.episodes, "n_points": suite.n_points,
-                    "sha256": load_dataset(data).fingerprint()},
+        **_cell_record(suite, cell, config, data),
         "evaluations": summary["evaluations"],
         "final_success_rate": summary["final_success_rate"],
         "final_success_ci95": summary["final_success_ci95"],
@@ -261,14 +305,106 @@ def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_d
         "started_at": round(started, 1),  # Unix time, so that cells run side by side can be lined up
         "finished_at": round(time.time(), 1),
         "final_eval_seconds": result.final_eval["seconds"] if result.final_eval else None,
-        "versions": _versions(),
-        "git_commit": _git_commit(),
-        "machine": {"cpus": os.cpu_count(), "threads": torch.get_num_threads(), "cells_at_once": at_once},
+        **_provenance(at_once),
     }
+    if write:
+        _write_record(results_dir, cell, record)
+    return record
+
+
+def _cell_record(suite: Suite, cell: Cell, config: "TrainConfig", data: Path) -> dict[str, Any]:
+    """What a cell is: its names, its config and its demonstrations."""
+    from bridgepolicy.data.dataset import load_dataset
+
+    episodes, n_points = cell_data(suite, cell)
+    return {
+        "suite": suite.results_folder,
+        "cell": cell.id,
+        "task": cell.task,
+        "method": cell.method,
+        "seed": cell.seed,
+        "sweep": dict(cell.sweep),
+        **({"label": cell.label} if cell.label else {}),
+        "config": dataclasses.asdict(config),
+        "dataset": {"path": str(data), "episodes": episodes, "n_points": n_points,
+                    "sha256": load_dataset(data).fingerprint()},
+    }
+
+
+def _provenance(at_once: int) -> dict[str, Any]:
+    """The versions, commit and machine a record was made with."""
+    import torch
+
+    return {"versions": _versions(), "git_commit": _git_commit(),
+            "machine": {"cpus": os.cpu_count(), "threads": torch.get_num_threads(), "cells_at_once": at_once}}
+
+
+def _write_record(results_dir: Path, cell: Cell, record: dict[str, Any]) -> None:
     results_dir.mkdir(parents=True, exist_ok=True)
     tmp = results_dir / f".{cell.id}.json.tmp"
     tmp.write_text(json.dumps(record, indent=1))
     os.replace(tmp, result_path(results_dir, cell))
+
+
+def trained_policy(work_dir: Path, cell: Cell) -> Path:
+    """Where a trained cell's final policy stays (evaluation-only cells load it from there)."""
+    return work_dir / cell.id / "policy"
+
+
+def needs_training(cell: Cell, work_dir: Path) -> bool:
+    """Whether an evaluation-only cell's source must be trained (again) first: its policy is not there."""
+    return not (trained_policy(work_dir, cell.source) / "model.safetensors").is_file()
+
+
+def eval_values(cell: Cell) -> dict[str, Any]:
+    """The policy config values an evaluation-only cell evaluates with (``policy.nfe=5`` -> ``{"nfe": 5}``)."""
+    other = [k for k, _ in cell.sweep if not k.startswith("policy.") or "." in k.removeprefix("policy.")]
+    if other:
+        raise ValueError(f"an evaluation-only cell sets top-level policy values only (policy.KEY), got {other}")
+    return {k.removeprefix("policy."): v for k, v in cell.sweep}
+
+
+def run_eval_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_dir: Path, at_once: int = 1
+                  ) -> dict[str, Any]:
+    """Evaluate the final policy of ``cell.source`` with the cell's policy values (``policy.nfe=5``, say) on
+    the source's evaluation episodes, and write the cell's result file. A source whose policy is gone (a new
+    machine) is trained again first; its result file, if any, is left as it is, and the record gives the final
+    success of the policy it evaluated."""
+    from bridgepolicy.configs import from_dict, to_dict
+    from bridgepolicy.data.dataset import load_dataset
+    from bridgepolicy.evaluate import env_config_for, evaluate
+    from bridgepolicy.policies import load_policy
+
+    t0, started = time.perf_counter(), time.time()
+    source = cell.source
+    if needs_training(cell, work_dir):  # run_suite trains it beforehand; this is for a cell run on its own
+        run_cell(suite, source, results_dir, data_dir, work_dir, at_once,
+                 write=not result_path(results_dir, source).exists())
+    source_summary = json.loads((work_dir / source.id / "summary.json").read_text())
+    data = cell_dataset(suite, source, data_dir)
+    config = cell_config(suite, cell, data, work_dir / cell.id)
+    policy = load_policy(trained_policy(work_dir, source))
+    policy.config = from_dict(type(policy.config), {**to_dict(policy.config), **eval_values(cell)})
+    ev = evaluate(policy, env_config_for(load_dataset(data).attrs, config.eval.env), episodes=config.eval.episodes,
+                  n_envs=config.eval.n_envs, seed=config.eval.seed, out=work_dir / cell.id / "eval", progress=False)
+    record = {
+        **_cell_record(suite, cell, config, data),
+        "evaluates": source.id,
+        # the final success of the policy evaluated here, from its own run: the source's result file has the same
+        # unless the policy was trained again (a new machine) and came out otherwise
+        "source_policy_final_success_rate": source_summary["final_success_rate"],
+        "evaluations": [],
+        "final_success_rate": ev["success_rate"],
+        "final_success_ci95": ev["ci95"],
+        "best5_success_rate": None,  # one evaluation, of the final policy
+        "steps_this_run": 0,  # no training: not a whole cell for the cost medians
+        "cell_seconds": round(time.perf_counter() - t0, 1),
+        "started_at": round(started, 1),
+        "finished_at": round(time.time(), 1),
+        "final_eval_seconds": ev["seconds"],
+        **_provenance(at_once),
+    }
+    _write_record(results_dir, cell, record)
     return record
 
 
@@ -280,6 +416,9 @@ def check_configs(suite: Suite, todo: list[Cell]) -> list["TrainConfig"]:
     configs = []
     for cell in todo:
         try:
+            cell_data(suite, cell)
+            if cell.eval_only:
+                eval_values(cell)
             configs.append(cell_config(suite, cell))
             make_config(configs[-1].head, **configs[-1].policy)
         except (ValueError, KeyError, TypeError) as e:
@@ -315,23 +454,31 @@ def run_suite(
         raise ValueError(f"jobs must be at least 1, got {jobs}")
     _git_commit()  # before the first cell: a commit made while the suite runs is not the code running
     deadline = None if minutes is None else time.time() + minutes * 60
+    # Two phases: the cells that train first, then the evaluation-only cells, whose trained policies the first
+    # phase made or (a source trained elsewhere, its policy not here) trains again, once for all its evaluations.
+    evals = [c for c in todo if c.eval_only]
+    trains = [c for c in todo if not c.eval_only]
+    trains += list(dict.fromkeys(c.source for c in evals if needs_training(c, work_dir) and c.source not in trains))
+    numbered = list(enumerate(trains + evals, 1))
+    phases = [numbered[:len(trains)], numbered[len(trains):]]
     if jobs == 1:
-        return _run_cells(suite, list(enumerate(todo, 1)), len(todo), results_dir, data_dir, work_dir, deadline,
-                          minutes)
-    for task in dict.fromkeys(c.task for c in todo):  # collected here, not by two workers at once
-        dataset_for(suite, task, data_dir)
+        return [rec for phase in phases
+                for rec in _run_cells(suite, phase, len(numbered), results_dir, data_dir, work_dir, deadline, minutes)]
+    for key in dict.fromkeys((c.task, *cell_data(suite, c)) for c in trains + evals):  # here, not in two workers
+        dataset_for(suite, *key, data_dir)
     most = max(threads)
     busy = f" ({jobs} x {most} threads on {os.cpu_count()} cores: more threads than cores)" \
         if most and jobs * most > (os.cpu_count() or 1) else ""
-    print(f"bench {suite.name}: {len(todo)} cells, {jobs} at a time{busy}", flush=True)
+    print(f"bench {suite.name}: {len(numbered)} cells, {jobs} at a time{busy}", flush=True)
     done, failures = [], []
-    job = functools.partial(_one_cell, suite, len(todo), results_dir, data_dir, work_dir, deadline, minutes, jobs)
+    job = functools.partial(_one_cell, suite, len(numbered), results_dir, data_dir, work_dir, deadline, minutes, jobs)
     # a fresh interpreter per worker (torch's thread pool is not fork-safe); each worker takes the next cell
     # when it is free, so a slow cell does not hold the others up
     with multiprocessing.get_context("spawn").Pool(jobs, maxtasksperchild=1) as pool:
-        for rec, error in pool.imap_unordered(job, list(enumerate(todo, 1)), chunksize=1):
-            done += [rec] if rec else []
-            failures += [error] if error else []
+        for phase in phases:
+            for rec, error in pool.imap_unordered(job, phase, chunksize=1):
+                done += [rec] if rec else []
+                failures += [error] if error else []
     if failures:
         raise RuntimeError(f"bench {suite.name}: {len(failures)} cell(s) failed; the others are saved and a rerun "
                            "does the rest:\n" + "\n".join(failures))
@@ -365,10 +512,13 @@ def _run_cells(suite: Suite, numbered: list[tuple[int, Cell]], total: int, resul
                 print(f"bench {suite.name}: {what}: the next would take about {need / 60:.1f} min and "
                       f"{max(left, 0) / 60:.1f} of the {minutes:g} min are left", flush=True)
                 break
-        print(f"bench {suite.name}: cell {k}/{total} {cell.id}", flush=True)
-        rec = run_cell(suite, cell, results_dir, data_dir, work_dir, at_once)
+        again = result_path(results_dir, cell).exists()  # a source trained again for its policy only
+        print(f"bench {suite.name}: cell {k}/{total} {cell.id}" + (" (trained again for its policy; its result "
+                                                                  "file stays)" if again else ""), flush=True)
+        rec = run_cell(suite, cell, results_dir, data_dir, work_dir, at_once, write=not again)
+        best = rec["best5_success_rate"]
         print(f"  {'' if at_once == 1 else f'cell {k}: '}final {rec['final_success_rate']:.2f}  "
-              f"best5 {rec['best5_success_rate']:.2f}  {rec['cell_seconds']:.0f} s", flush=True)
+              + (f"best5 {best:.2f}  " if best is not None else "") + f"{rec['cell_seconds']:.0f} s", flush=True)
         done.append(rec)
         finished.append(rec)
     return done

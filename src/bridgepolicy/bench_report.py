@@ -51,12 +51,12 @@ TEXT = {
 }
 
 
-def _section(title: str, intro: str, columns: list[str]) -> list[str]:
+def section(title: str, intro: str, columns: list[str]) -> list[str]:
     """A section's heading, its fixed text and the head of its table."""
-    return [f"## {title}", "", intro, "", _row(columns), "|---" * len(columns) + "|"]
+    return [f"## {title}", "", intro, "", table_row(columns), "|---" * len(columns) + "|"]
 
 
-def _row(cells: list[str]) -> str:
+def table_row(cells: list[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
@@ -68,6 +68,11 @@ def _paper() -> dict[str, Any]:
 def paper_results() -> dict[str, dict[str, list[float]]]:
     """task -> method -> [mean, std] from the paper's appendix tables."""
     return _paper()["tasks"]
+
+
+def paper_ablations() -> dict[str, dict[str, Any]]:
+    """axis -> {"table": where in the paper, "tasks": paper task -> column -> success} (bridgepolicy.ablations)."""
+    return _paper()["ablations"]
 
 
 def paper_table1() -> dict[str, dict[str, list[float]]]:
@@ -84,7 +89,7 @@ def _table(records: list[dict], metric: str) -> dict[str, dict[str, list[float]]
     return t
 
 
-def _fmt(values: list[float]) -> str:
+def fmt_seeds(values: list[float]) -> str:
     if not values:
         return "-"
     if len(values) == 1:
@@ -104,8 +109,11 @@ def merged_results(suite: Suite, results_dirs: list[Path]) -> list[dict[str, Any
 
 
 def default_report_path(suite: Suite) -> Path:
-    """docs/results.md for cpu8, docs/results-X.md for another table (suite X); for a curve,
+    """docs/results.md for cpu8, docs/results-X.md for another table (suite X), docs/ablations.md for any
+    ablation suite; for a curve,
     docs/learning-curve.md (suite `curve`) or docs/learning-curve-X.md (suite `curve-X`)."""
+    if suite.kind == "ablation":
+        return Path("docs/ablations.md")
     if suite.kind != "curve":
         return Path("docs/results.md" if suite.name == "cpu8" else f"docs/results-{suite.name}.md")
     tag = suite.name.removeprefix("curve").lstrip("-")
@@ -115,7 +123,7 @@ def default_report_path(suite: Suite) -> Path:
 READING = "## Reading"  # a hand-written section from this heading on survives regeneration
 
 
-def _evaluation(suite: Suite) -> tuple[int, str]:
+def evaluation_words(suite: Suite) -> tuple[int, str]:
     """Episodes per evaluation and the words for its seeds, as the suite's cells are configured."""
     from bridgepolicy.train import preset
 
@@ -123,7 +131,7 @@ def _evaluation(suite: Suite) -> tuple[int, str]:
     return ev.episodes, f"{ev.episodes} episodes, seeds {ev.seed}-{ev.seed + ev.episodes - 1}"
 
 
-def _write(out_md: Path, lines: list[str]) -> Path:
+def write_page(out_md: Path, lines: list[str]) -> Path:
     """Write the generated report, keeping a hand-written "## Reading ..." section of the old one."""
     text = "\n".join(lines) + "\n"
     old = out_md.read_text() if out_md.is_file() else ""
@@ -186,6 +194,10 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
     """The suite's page, section by section as it reads, from the result files of ``results_dirs``."""
     if isinstance(results_dirs, (str, Path)):
         results_dirs = [Path(results_dirs)]
+    if suite.kind == "ablation":
+        from bridgepolicy.ablation_report import write_ablation_report  # it builds on this module
+
+        return write_ablation_report(suite, results_dirs, out_md)
     records = merged_results(suite, results_dirs)
     if suite.kind == "curve":
         return _write_curve(suite, records, out_md)
@@ -209,12 +221,12 @@ def write_report(suite: Suite, results_dirs: list[Path] | Path, out_md: Path) ->
     if records:
         _plot(suite, final, png)
         lines += [f"![success per method and task](img/{png.name})", ""]
-    return _write(out_md, lines)
+    return write_page(out_md, lines)
 
 
 def _protocol(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
     """What every cell was given: data, training, evaluation, and what the cells cost."""
-    _, episodes = _evaluation(suite)
+    _, episodes = evaluation_words(suite)
     fingerprints = dataset_fingerprints(records)
     return [
         "## Protocol",
@@ -243,17 +255,17 @@ def _group_tables(suite: Suite, records: list[dict[str, Any]], groups: dict[str,
         tasks = groups.get(level)
         if not tasks:
             continue
-        lines += [f"## MetaWorld {GROUP_TITLES[level]}", "", _row(["method", *tasks, "group mean"]),
+        lines += [f"## MetaWorld {GROUP_TITLES[level]}", "", table_row(["method", *tasks, "group mean"]),
                   "|---" * (len(tasks) + 2) + "|"]
         for method in suite.methods:
             for label, table in (("final", final), ("best", best)):
                 means = [np.mean(table[method][t]) for t in tasks if table[method][t]]
                 group = f"{np.mean(means):.2f}" if len(means) == len(tasks) else "-"
-                lines.append(_row([f"{method} ({label})", *(_fmt(table[method][t]) for t in tasks), group]))
+                lines.append(table_row([f"{method} ({label})", *(fmt_seeds(table[method][t]) for t in tasks), group]))
             ref = [paper.get(t, {}).get(method) for t in tasks]
             if any(ref):
                 group = f"{np.mean([v[0] for v in ref]):.2f}" if all(ref) else "-"
-                lines.append(_row([f"{method} (paper)", *(f"{v[0]:.2f}±{v[1]:.2f}" if v else "-" for v in ref), group]))
+                lines.append(table_row([f"{method} (paper)", *(f"{v[0]:.2f}±{v[1]:.2f}" if v else "-" for v in ref), group]))
         lines.append("")
     return lines
 
@@ -265,7 +277,7 @@ def _per_seed(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
     if not steps:
         return []
     seeds = " / ".join(f"seed {s}" for s in suite.seeds)
-    lines = _section(f"Every cell, step by step (success at steps {', '.join(map(str, steps))}; {seeds})",
+    lines = section(f"Every cell, step by step (success at steps {', '.join(map(str, steps))}; {seeds})",
                      TEXT["per_seed"], ["task", *suite.methods])
     for task in suite.tasks:
         row = []
@@ -291,12 +303,12 @@ def _summary(suite: Suite, records: list[dict], groups: dict[str, list[str]]) ->
     levels = [lv for lv in DIFFICULTY if groups.get(lv)]
     table1 = paper_table1()
     paper = paper_results()
-    lines = _section("Summary: group means (the layout of the paper's Table 1)", TEXT["summary"],
+    lines = section("Summary: group means (the layout of the paper's Table 1)", TEXT["summary"],
                      ["method", *(GROUP_TITLES[lv] for lv in levels), "mean of groups"])
     for method in suite.methods:
         for label, metric in (("final", "final_success_rate"), ("best", "best5_success_rate")):
             per_group = [_group_means_per_seed(records, metric, method, groups[lv]) for lv in levels]
-            cells = [_fmt(v) for v in per_group]
+            cells = [fmt_seeds(v) for v in per_group]
             mean = f"{np.mean([np.mean(v) for v in per_group]):.2f}" if all(per_group) else "-"
             lines.append(f"| {method} ({label}) | " + " | ".join(cells) + f" | {mean} |")
         ref = [[paper.get(t, {}).get(method) for t in groups[lv]] for lv in levels]
@@ -339,7 +351,7 @@ def _against_baselines(suite: Suite, records: list[dict], ours: str = "BridgePol
     others = [m for m in suite.methods if m != ours]
     if ours not in suite.methods or not others:
         return []
-    lines = _section(f"{ours} minus each baseline (final success, episodes pooled over seeds)", TEXT["pooled"],
+    lines = section(f"{ours} minus each baseline (final success, episodes pooled over seeds)", TEXT["pooled"],
                      ["baseline", *suite.tasks, "better / no difference / worse"])
     for other in others:
         cells, tally = [], [0, 0, 0]
@@ -396,7 +408,7 @@ def _over_tasks(suite: Suite, final: dict[str, dict[str, list[float]]], groups: 
     columns = [(GROUP_TITLES[lv], groups[lv]) for lv in levels]
     if len(levels) > 1:
         columns.append((f"all {len(suite.tasks)} tasks", list(suite.tasks)))
-    lines = _section(f"{ours} minus each baseline over tasks (final success, with the spread between seeds)",
+    lines = section(f"{ours} minus each baseline over tasks (final success, with the spread between seeds)",
                      TEXT["over_tasks"], ["baseline", *(title for title, _ in columns)])
     for other in others:
         cells = []
@@ -483,7 +495,7 @@ def _write_curve(suite: Suite, records: list[dict[str, Any]], out_md: Path) -> P
         for step, rate in curve_points(r):
             curves[r["method"]][step].append(rate)
     steps = sorted({s for c in curves.values() for s in c})
-    n_episodes, episodes = _evaluation(suite)
+    n_episodes, episodes = evaluation_words(suite)
     lines = [
         *_header(suite, records, "Learning curve",
                  after=f"Task: {', '.join(suite.tasks)}; {suite.episodes} demonstrations, {suite.n_points} points, "
@@ -509,7 +521,7 @@ def _write_curve(suite: Suite, records: list[dict[str, Any]], out_md: Path) -> P
         png = out_md.parent / "img" / f"{suite.name}_steps.png"
         _plot_curve(suite, curves, png, n_episodes)
         lines += [f"![success against training steps](img/{png.name})", ""]
-    return _write(out_md, lines)
+    return write_page(out_md, lines)
 
 
 def _plot_curve(suite: Suite, curves: dict[str, dict[int, list[float]]], png: Path, n_episodes: int) -> None:

@@ -253,7 +253,7 @@ def _bench(args: argparse.Namespace) -> int:
     suite = get_suite(args.suite)
     sweep = parse_sweep(args.sweep)
     root = Path(args.root)
-    results, runs = root / "results" / suite.name, root / "runs" / suite.name
+    results, runs = root / "results" / suite.results_folder, root / "runs" / suite.results_folder
     if args.list:
         return _bench_list(suite, suite_status(suite, results, runs, args.shard, sweep, args.cell))
     run_suite(suite, results, root / "data", runs, args.shard, sweep, args.limit, args.minutes, args.cell, args.jobs)
@@ -283,7 +283,8 @@ def _bench_list(suite, rows: list[dict]) -> int:
 def _bench_report_arguments(p: argparse.ArgumentParser) -> None:
     _suite_arguments(p)
     p.add_argument("--results", nargs="+", help="result folders to merge (default: ROOT/results/SUITE)")
-    p.add_argument("--out", help="report to write (default: docs/results.md; docs/learning-curve[-NAME].md for a curve suite)")
+    p.add_argument("--out", help="report to write (default: docs/results.md; docs/learning-curve[-NAME].md for a curve "
+                   "suite; docs/ablations.md for an ablation suite)")
 
 
 @command("bench-report", "write docs/results.md from a suite's result files", _bench_report_arguments)
@@ -294,7 +295,7 @@ def _bench_report(args: argparse.Namespace) -> int:
     from bridgepolicy.bench_report import default_report_path, write_report
 
     suite = get_suite(args.suite)
-    dirs = [Path(d) for d in args.results] if args.results else [Path(args.root) / "results" / suite.name]
+    dirs = [Path(d) for d in args.results] if args.results else [Path(args.root) / "results" / suite.results_folder]
     out = write_report(suite, dirs, Path(args.out) if args.out else default_report_path(suite))
     print(f"wrote {out}")
     return 0

@@ -6,6 +6,7 @@ modes, saves the policy, loads it back and checks that the reloaded copy predict
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -16,7 +17,7 @@ import torch
 from bridgepolicy.data.dataset import InMemoryWindows
 from bridgepolicy.data.synthetic import TwoModeProblem
 from bridgepolicy.keys import STATE
-from bridgepolicy.policies import Policy, load_policy
+from bridgepolicy.policies import POLICIES, Policy, load_policy
 from bridgepolicy.train import EvalSettings, TrainConfig, train
 
 
@@ -31,7 +32,7 @@ def tiny_overrides(problem: TwoModeProblem, head: str) -> dict[str, Any]:
         unet=dict(down_dims=[32, 64], step_embed_dim=32),
         encoder=dict(point_hidden=[32, 32], point_out=32, state_out=32),
     )
-    if head == "bridge":
+    if "aligner" in {f.name for f in dataclasses.fields(POLICIES[head].config_class)}:  # the heads with the aligner
         o["aligner"] = dict(point_hidden=[32])
     return o
 

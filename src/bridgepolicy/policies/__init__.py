@@ -1,10 +1,15 @@
-"""Policy heads over one shared stack. ``make_policy(head, **config)`` and ``load_policy(dir)``."""
+"""Policy heads over one shared stack. ``make_policy(head, **config)`` and ``load_policy(dir)``.
+
+The ``-aligned`` heads carry BridgePolicy's aligner (paper Table 5: only the head differs)."""
 
 from __future__ import annotations
 
 from typing import Any
 
 from bridgepolicy.configs import from_dict
+from bridgepolicy.policies.aligned import (
+    AlignedDiffusionConfig, AlignedDiffusionPolicy, AlignedRegressionConfig, AlignedRegressionPolicy,
+)
 from bridgepolicy.policies.base import NonFiniteActionError, Policy, PolicyConfig, load_policy, policy_types
 from bridgepolicy.policies.bridge import BridgeConfig, BridgePolicy
 from bridgepolicy.policies.diffusion import DiffusionConfig, DiffusionPolicy
@@ -12,7 +17,8 @@ from bridgepolicy.policies.flow import FlowConfig, FlowPolicy
 from bridgepolicy.policies.regression import RegressionConfig, RegressionPolicy
 
 POLICIES: dict[str, type[Policy]] = {
-    cls.name: cls for cls in (BridgePolicy, DiffusionPolicy, FlowPolicy, RegressionPolicy)
+    cls.name: cls for cls in (BridgePolicy, DiffusionPolicy, FlowPolicy, RegressionPolicy, AlignedDiffusionPolicy,
+                              AlignedRegressionPolicy)
 }
 
 
@@ -32,6 +38,7 @@ def make_policy(head: str, config: PolicyConfig | None = None, **overrides: Any)
 
 
 __all__ = [
+    "AlignedDiffusionConfig", "AlignedDiffusionPolicy", "AlignedRegressionConfig", "AlignedRegressionPolicy",
     "POLICIES", "Policy", "PolicyConfig", "BridgeConfig", "BridgePolicy", "DiffusionConfig", "DiffusionPolicy",
     "FlowConfig", "FlowPolicy", "NonFiniteActionError", "RegressionConfig", "RegressionPolicy", "load_policy",
     "make_config",

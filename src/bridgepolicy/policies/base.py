@@ -124,7 +124,8 @@ class Policy(nn.Module):
         self.config = config
         c = config
         self.encoder = ObservationEncoder(c.state_dim, c.point_channels, c.n_obs_steps, c.encoder)
-        self.unet = ConditionalUnet1D(c.action_dim, self.encoder.out_dim, c.unet, input_dim=unet_input_dim)
+        self.unet = ConditionalUnet1D(c.action_dim, self.encoder.out_dim + self.extra_cond_dim(), c.unet,
+                                      input_dim=unet_input_dim)
         self.normalizer = MinMaxNormalizer(
             {"action": c.action_dim, "state": c.state_dim, "point_cloud": c.point_channels}
         )
@@ -144,6 +145,10 @@ class Policy(nn.Module):
     ) -> torch.Tensor:
         """cond (B, Dc) -> normalised action chunk (B, H, Da)."""
         raise NotImplementedError
+
+    def extra_cond_dim(self) -> int:
+        """Features a head adds to the encoder's condition before the U-Net reads it (0: none)."""
+        return 0
 
     def on_train_step(self, step: int, total_steps: int) -> None:
         """Called by the training loop before each step; heads with a training schedule override it."""

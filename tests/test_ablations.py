@@ -1,0 +1,156 @@
+"""The ablation axes, the heads with the aligner, the evaluation-only cells and the ablation report."""
+
+import json
+import re
+
+import pytest
+import torch
+
+from bridgepolicy.ablations import AXES, SUITES, Axis, Variant, axes_suite, get_axis
+from bridgepolicy.bench import SUITES as BENCH_SUITES
+from bridgepolicy.bench import cell_data, cell_overrides, cells, check_configs, get_suite, result_path, run_suite
+from bridgepolicy.bench_report import write_report
+from bridgepolicy.policies import make_policy
+
+
+def test_the_ablation_plan_runs_each_shared_cell_once_and_the_decisive_axes_first():
+    suite = get_suite("ablations")
+    plan = cells(suite)
+    ids = [c.id for c in plan]
+    assert len(ids) == len(set(ids)) == 243
+    assert sum(c.eval_only for c in plan) == 72  # NFE: 3 tasks x 3 seeds x 2 methods x 4 values besides 10
+    assert sum(len(a.cells()) for a in AXES) == 309  # so 66 cells are shared between axes
+    # the default BridgePolicy cell of pick-place-wall, seed 0, stands in nine axes (all but demos) and runs once
+    default = "pick-place-wall__BridgePolicy__seed0"
+    assert sum(default in {c.id for c in a.cells()} for a in AXES) == 9 and ids.count(default) == 1
+    heads = [c.id for c in get_axis("heads").cells()]
+    assert ids[:len(heads)] == heads  # heads first, then fusion and aligner; NFE last
+    assert all(c.eval_only for c in plan[-72:])
+    every_view = {c.id for name, s in SUITES.items() if name != "ablations" for c in cells(s)}
+    assert every_view == set(ids) and {s.results_folder for s in SUITES.values()} == {"ablations"}
+    assert len(check_configs(suite, plan)) == 243  # every cell's config is valid
+
+
+def test_a_variant_sets_only_what_its_column_names():
+    suite = get_suite("ablations")
+    by_id = {c.id: c for c in cells(suite)}
+    base = cell_overrides(suite, by_id["coffee-push__BridgePolicy__seed1"])
+    concat = cell_overrides(suite, by_id["coffee-pull__BridgePolicy__seed0__concat"])
+    assert concat["policy"] == {"aligner": {"fusion": "concat"}} and base.get("policy", {}) == {}
+    lam = cell_overrides(suite, by_id["coffee-push__BridgePolicy__seed1__lam30_gamma1e5"])
+    assert lam["policy"] == {"lam": 30 / 255, "gamma": 1e5}
+    assert {k: v for k, v in lam.items() if k != "policy"} == {k: v for k, v in base.items() if k != "policy"}
+    demos = by_id["stick-pull__DP3__seed1__demos20"]
+    assert cell_data(suite, demos) == (20, 256) and "episodes" not in cell_overrides(suite, demos)
+    assert cell_data(suite, by_id["pick-place__DP3__seed0__points512"]) == (10, 512)
+    assert cell_overrides(suite, by_id["coffee-pull__DP3+aligner__seed2"])["head"] == "diffusion-aligned"
+    assert base["precision"] == "bf16-encoders" and base["threads"] == 1  # the fast path
+
+
+def _tiny(head: str, **extra):
+    return make_policy(head, state_dim=3, action_dim=2, n_points=16, horizon=4, n_obs_steps=2, n_action_steps=2,
+                       unet=dict(down_dims=[16, 32], step_embed_dim=16),
+                       encoder=dict(point_hidden=[16], point_out=16, state_out=16),
+                       **({"aligner": dict(point_hidden=[16])} if head.endswith("-aligned") else {}), **extra)
+
+
+def _batch(B=8):
+    g = torch.Generator().manual_seed(0)
+    return {"observation.state": torch.rand(B, 2, 3, generator=g),
+            "observation.point_cloud": torch.rand(B, 2, 16, 3, generator=g),
+            "action": torch.rand(B, 4, 2, generator=g) * 2 - 1}
+
+
+@pytest.mark.parametrize("head", ["diffusion-aligned", "regression-aligned"])
+def test_a_head_with_the_aligner_reads_z_obs_and_trains_it_by_clip_until_it_is_frozen(head):
+    policy, plain = _tiny(head, alpha=0.5), _tiny(head.removesuffix("-aligned"))
+    def cond_width(p):  # what the U-Net's first FiLM layer reads
+        return next(m.cond_encoder[1].in_features for m in p.unet.modules() if hasattr(m, "cond_encoder"))
+
+    assert cond_width(policy) - cond_width(plain) == 4 * 2  # the flattened z_obs (H=4 x Da=2)
+    assert policy.encoder.out_dim == plain.encoder.out_dim
+    batch = _batch()
+    policy.fit_normalizer({k: v.reshape(-1, v.shape[-1]) for k, v in batch.items()})
+    policy.on_train_step(0, 100)
+    torch.manual_seed(1)
+    loss, m = policy(batch)
+    assert loss.item() == pytest.approx((m["loss_head"] + 0.5 * m["loss_align"]).item(), rel=1e-6)
+    loss.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.aligner.parameters())
+    policy.zero_grad()
+    policy.on_train_step(2, 100)  # past 50/3000 of 100 steps: frozen
+    torch.manual_seed(1)
+    loss, m = policy(batch)
+    assert "loss_align" not in m and loss.item() == m["loss_head"].item()
+    assert not any(p.requires_grad for p in policy.aligner.parameters())
+    # the sampled chunk depends on the aligner's output
+    obs = {k: v for k, v in batch.items() if k != "action"}
+    policy.eval()
+    a = policy.predict_action_chunk(obs, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        policy.aligner.point_proj.bias.add_(1.0)
+    b = policy.predict_action_chunk(obs, torch.Generator().manual_seed(0))
+    assert (a - b).abs().max() > 1e-4
+
+
+def _smoke_axes():
+    alpha = Axis("alpha", "alpha", "?", ("reach",), (0,),
+                 (Variant("1.0"), Variant("0.0", "alpha0", sweep=(("policy.alpha", 0.0),))), default="1.0")
+    nfe = Axis("nfe", "nfe", "?", ("reach",), (0,),
+               tuple(Variant(str(n), "" if n == 10 else f"nfe{n}", m, () if n == 10 else ((key, n),), row=m)
+                     for m, key in (("BridgePolicy", "policy.nfe"), ("DP3", "policy.num_inference_steps"))
+                     for n in (1, 10)),
+               default="10", eval_only=True)
+    smoke = BENCH_SUITES["smoke"]
+    return [alpha, nfe], axes_suite("smoke-ablations", [alpha, nfe], "A smoke-size ablation.", train=smoke.train,
+                                    episodes=smoke.episodes, n_points=smoke.n_points, folder="smoke-ablations")
+
+
+def test_a_smoke_ablation_runs_evaluates_saved_policies_and_reports_the_files_numbers(tmp_path, capsys):
+    axes, suite = _smoke_axes()
+    results, data, runs = tmp_path / "results", tmp_path / "data", tmp_path / "runs"
+    done = run_suite(suite, results, data, runs)
+    assert sorted(r["cell"] for r in done) == sorted(c.id for c in cells(suite)) and len(done) == 5
+    by_cell = {r["cell"]: r for r in done}
+    nfe1 = by_cell["reach__BridgePolicy__seed0__nfe1"]
+    assert nfe1["evaluates"] == "reach__BridgePolicy__seed0"
+    assert nfe1["source_policy_final_success_rate"] == by_cell["reach__BridgePolicy__seed0"]["final_success_rate"]
+    assert nfe1["config"]["policy"]["nfe"] == 1 and nfe1["evaluations"] == [] and nfe1["steps_this_run"] == 0
+    ev = json.loads((runs / "reach__BridgePolicy__seed0__nfe1" / "eval" / "eval.json").read_text())
+    assert nfe1["final_success_rate"] == ev["success_rate"] and ev["episodes"] == 2
+    assert by_cell["reach__BridgePolicy__seed0__alpha0"]["config"]["policy"]["alpha"] == 0.0
+
+    # the report's numbers are the files'
+    out = write_report(suite, [results], tmp_path / "docs" / "ablations.md")
+    assert out.name == "ablations.md"
+    text = out.read_text()
+    assert "Cells done: 5 of 5 (3 trained, 2 evaluation-only)" in text
+    for rec in done:
+        label = rec.get("label", "")
+        axis = axes[1] if label.startswith("nfe") or (not label and rec["method"] == "DP3") else axes[0]
+        section = text[text.index(f"(`ablate-{axis.name}`)"):]
+        section = section[:section.index("The difference to the default")]
+        row = next(line for line in section.splitlines() if line.startswith("| reach |")
+                   and (axis is axes[0] or f"| {rec['method']} |" in line))
+        assert f"{rec['final_success_rate']:.2f} (n=1)" in row
+    d = by_cell["reach__BridgePolicy__seed0__alpha0"]["final_success_rate"] - \
+        by_cell["reach__BridgePolicy__seed0"]["final_success_rate"]
+    assert re.search(r"\| 0\.0 \| \**" + re.escape(f"{d:+.2f} ["), text)  # the alpha=0 row of the differences
+    assert (tmp_path / "docs" / "img" / "ablation_alpha.png").is_file()
+
+    # a new machine: the trained policy is gone; the evaluation-only cell trains its source again first and
+    # leaves the source's result file as it was
+    import shutil
+
+    source_file = result_path(results, cells(suite)[0])
+    before = source_file.read_text()
+    shutil.rmtree(runs / "reach__BridgePolicy__seed0")
+    result_path(results, next(c for c in cells(suite) if c.label == "nfe1" and c.method == "BridgePolicy")).unlink()
+    capsys.readouterr()
+    again = run_suite(suite, results, data, runs)
+    assert [r["cell"] for r in again] == ["reach__BridgePolicy__seed0", "reach__BridgePolicy__seed0__nfe1"]
+    assert "trained again for its policy; its result file stays" in capsys.readouterr().out
+    assert source_file.read_text() == before
+    # deterministic training: the policy trained again is the one evaluated before
+    assert again[1]["source_policy_final_success_rate"] == json.loads(before)["final_success_rate"]
+    assert again[1]["final_success_rate"] == nfe1["final_success_rate"]
