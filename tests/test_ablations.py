@@ -8,7 +8,9 @@ import torch
 
 from bridgepolicy.ablations import AXES, SUITES, Axis, Variant, axes_suite, get_axis
 from bridgepolicy.bench import SUITES as BENCH_SUITES
-from bridgepolicy.bench import cell_data, cell_overrides, cells, check_configs, get_suite, result_path, run_suite
+from bridgepolicy.bench import (
+    cell_data, cell_overrides, cells, check_configs, get_suite, only, result_path, run_suite,
+)
 from bridgepolicy.bench_report import write_report
 from bridgepolicy.policies import make_policy
 
@@ -29,6 +31,8 @@ def test_the_ablation_plan_runs_each_shared_cell_once_and_the_decisive_axes_firs
     every_view = {c.id for name, s in SUITES.items() if name != "ablations" for c in cells(s)}
     assert every_view == set(ids) and {s.results_folder for s in SUITES.values()} == {"ablations"}
     assert len(check_configs(suite, plan)) == 243  # every cell's config is valid
+    # a default cell's id names that cell only, not the variants that extend it
+    assert [c.id for c in only(plan, [default])] == [default]
 
 
 def test_a_variant_sets_only_what_its_column_names():

@@ -195,7 +195,8 @@ def cells(suite: Suite, sweep: dict[str, list[Any]] | None = None) -> list[Cell]
 
 def only(all_cells: list[Cell], ids: list[str] | None) -> list[Cell]:
     """The cells named by id (``--cell door-open__BridgePolicy__seed0``; with a sweep, the id without its
-    values names every swept variant); None keeps them all."""
+    values names every swept variant, unless it is a cell's own id, as an ablation's default is); None keeps
+    them all."""
     if not ids:
         return all_cells
     known = {c.id for c in all_cells} | {c.base_id for c in all_cells}
@@ -204,7 +205,8 @@ def only(all_cells: list[Cell], ids: list[str] | None) -> list[Cell]:
         close = difflib.get_close_matches(unknown[0], sorted(known), n=3)
         raise ValueError(f"no cell {unknown[0]!r} in this suite" + (f"; did you mean {', '.join(close)}?" if close else
                                                                   "; `bridgepolicy bench --list` names them"))
-    return [c for c in all_cells if c.id in ids or c.base_id in ids]
+    exact = {c.id for c in all_cells} & set(ids)  # an id that is a cell's names that cell only
+    return [c for c in all_cells if c.id in ids or (c.base_id in ids and c.base_id not in exact)]
 
 
 def shard(all_cells: list[Cell], spec: str | None) -> list[Cell]:
