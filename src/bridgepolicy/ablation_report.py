@@ -3,6 +3,7 @@ its own tasks, each variant's difference to the default with its interval, and a
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -11,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from bridgepolicy.ablations import Axis
-from bridgepolicy.bench import Suite, load_results
+from bridgepolicy.bench import Cell, Suite, cell_config, load_results
 from bridgepolicy.bench_report import (
     compute_cost, dataset_fingerprints, difference_interval, evaluation_words, fmt_seeds, seed_spread_difference,
     paper_ablations, table_row, write_page,
@@ -157,6 +158,25 @@ def _plot(axis: Axis, table, png: Path) -> None:
                      "outlined", fontsize=10, pad=30)
 
 
+def _borrowed(suite: Suite, records: list[dict[str, Any]], plan: dict[str, Cell]) -> list[str]:
+    """The protocol's line on cells whose files another suite made; their configuration must be the one the
+    cell has here (but for the run folder), or they are refused."""
+    other: dict[str, list[str]] = defaultdict(list)
+    for r in records:
+        if r["suite"] == suite.results_folder:
+            continue
+        want = json.loads(json.dumps(dataclasses.asdict(  # as the file holds it (tuples as lists)
+            cell_config(suite, plan[r["cell"]], r["config"]["dataset"], r["config"]["out"]))))
+        if want != r["config"]:
+            diff = sorted(k for k in want if want[k] != r["config"].get(k))
+            raise ValueError(f"{r['cell']}: its file comes from suite {r['suite']!r} with another configuration "
+                             f"than this suite's ({', '.join(diff)} differ); remove it and run the cell here")
+        other[r["suite"]].append(r["cell"])
+    return [f"- {len(cells)} cells are suite `{name}`'s, whose cells are these with the same configuration and "
+            f"demonstrations (their files are copied here as they were): {', '.join(sorted(cells))};"
+            for name, cells in sorted(other.items())]
+
+
 def load_ablation_records(results_dirs: list[Path]) -> dict[str, dict[str, Any]]:
     """cell id -> record over the folders (the first folder wins)."""
     seen: dict[str, dict[str, Any]] = {}
@@ -193,6 +213,7 @@ def write_ablation_report(suite: Suite, results_dirs: list[Path], out_md: Path) 
         f"- training: preset `{suite.preset}` with {json.dumps(suite.train)}: the same for every variant; a "
         "variant changes only what its column names;",
         f"- evaluation: {episodes}; **final** success (the last checkpoint) throughout;",
+        *_borrowed(suite, mine, {c.id: c for a in axes for c in a.cells()}),
         *compute_cost(suite, trained),
         "- the paper's numbers are on its own tasks (Adroit, DexArt and other MetaWorld tasks) at 3000 epochs; "
         "they are given beside ours for the direction of each effect, not as a target for these cells.",
