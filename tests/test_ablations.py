@@ -142,6 +142,18 @@ def test_a_smoke_ablation_runs_evaluates_saved_policies_and_reports_the_files_nu
     assert re.search(r"\| 0\.0 \| \**" + re.escape(f"{d:+.2f} ["), text)  # the alpha=0 row of the differences
     assert (tmp_path / "docs" / "img" / "ablation_alpha.png").is_file()
 
+    # a cell's file made by another suite with this configuration is named; with another one it is refused
+    borrowed = result_path(results, cells(suite)[1])
+    rec = json.loads(borrowed.read_text())
+    borrowed.write_text(json.dumps({**rec, "suite": "elsewhere", "config": {**rec["config"], "out": "/else"}}))
+    text = write_report(suite, [results], tmp_path / "docs" / "ablations.md").read_text()
+    assert "- 1 cell is suite `elsewhere`'s" in text and "reach__BridgePolicy__seed0__alpha0;" in text
+    borrowed.write_text(json.dumps({**rec, "suite": "elsewhere", "config": {**rec["config"], "lr": 1.0}}))
+    with pytest.raises(ValueError, match="alpha0: its file comes from suite 'elsewhere' with another configuration"
+                                         " than this suite's \\(lr differ\\)"):
+        write_report(suite, [results], tmp_path / "docs" / "ablations.md")
+    borrowed.write_text(json.dumps(rec))
+
     # a new machine: the trained policy is gone; the evaluation-only cell trains its source again first and
     # leaves the source's result file as it was
     import shutil

@@ -172,8 +172,9 @@ def _borrowed(suite: Suite, records: list[dict[str, Any]], plan: dict[str, Cell]
             raise ValueError(f"{r['cell']}: its file comes from suite {r['suite']!r} with another configuration "
                              f"than this suite's ({', '.join(diff)} differ); remove it and run the cell here")
         other[r["suite"]].append(r["cell"])
-    return [f"- {len(cells)} cells are suite `{name}`'s, whose cells are these with the same configuration and "
-            f"demonstrations (their files are copied here as they were): {', '.join(sorted(cells))};"
+    return [f"- {len(cells)} {'cell is' if len(cells) == 1 else 'cells are'} suite `{name}`'s, the same cells with "
+            f"the same configuration and demonstrations (the files are copied here as they were): "
+            f"{', '.join(sorted(cells))};"
             for name, cells in sorted(other.items())]
 
 
