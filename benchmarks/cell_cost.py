@@ -69,16 +69,17 @@ def run_path(name: str, cell_ids: list[str], root: Path, baseline: str) -> tuple
            *[a for c in cell_ids for a in ("--cell", c)], *sweep]
     if not path.get("baseline"):
         cmd += ["--jobs", str(path["jobs"])]
+    tag = "".join(f"__{k}={v}" for k, v in settings.items())
+    files = [work / "results" / "cpu8" / f"{c}{tag}.json" for c in cell_ids]
+    if done := [f for f in files if f.exists()]:
+        raise SystemExit(f"{done[0]} is there from an earlier run: a cost is the wall time of a run that does every "
+                         "cell, so give a --root without it (or none: a new temporary folder)")
     t0 = time.perf_counter()
     out = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     wall = time.perf_counter() - t0
     if out.returncode:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stdout[-3000:]}")
-    tag = "".join(f"__{k}={v}" for k, v in settings.items())
-    records = [json.loads((work / "results" / "cpu8" / f"{c}{tag}.json").read_text()) for c in cell_ids]
-    if all("started_at" in r for r in records):  # the cells' own span: right also when they ran before
-        wall = max(r["finished_at"] for r in records) - min(r["started_at"] for r in records)
-    return records, wall
+    return [json.loads(f.read_text()) for f in files], wall
 
 
 def cost_row(name: str, records: list[dict], wall: float) -> str:
@@ -105,8 +106,8 @@ def main() -> None:
     ap.add_argument("--paths", nargs="+", default=["base", "fast-serial", "fast"], choices=list(PATHS))
     ap.add_argument("--baseline", default=BASELINE, help="the commit whose code the base path runs")
     ap.add_argument("--out", default="docs/performance.md")
-    ap.add_argument("--root", help="scratch folder (default: a new temporary one); cells already done there "
-                    "are not run again, and their records keep their own timings")
+    ap.add_argument("--root", help="scratch folder (default: a new temporary one); it must not hold these cells "
+                    "done already (their demonstrations are reused)")
     args = ap.parse_args()
     from bridgepolicy.bench import dataset_for, get_suite
 

@@ -48,6 +48,19 @@ def pairs(results: Path) -> list[tuple[dict, dict]]:
     return matched
 
 
+def t_half(diffs: list[float]) -> float:
+    """The half width of the 95% t interval of the mean of paired differences (two or more)."""
+    return float(stats.t.ppf(0.975, len(diffs) - 1) * statistics.stdev(diffs) / len(diffs) ** 0.5)
+
+
+def mean_interval(diffs: list[float]) -> str:
+    """The words for the 95% t interval of the mean of paired differences ("" for one pair)."""
+    if len(diffs) < 2:
+        return ""
+    mean, half = statistics.fmean(diffs), t_half(diffs)
+    return f", 95% interval [{mean - half:+.3f}, {mean + half:+.3f}] (t over the {len(diffs)} pairs)"
+
+
 def section(matched: list[tuple[dict, dict]], n_cells: int) -> str:
     rows, diffs, outside = [], [], []
     for ref, fast in matched:
@@ -61,12 +74,17 @@ def section(matched: list[tuple[dict, dict]], n_cells: int) -> str:
         rows.append(f"| {ref['task']} | {ref['method']} | {ref['final_success_rate']:.2f} | [{lo:.2f}, {hi:.2f}] | "
                     f"{fast['final_success_rate']:.2f} | {d:+.2f} | {'yes' if inside else '**no**'} | "
                     f"{ref['best5_success_rate']:.2f} | {fast['best5_success_rate']:.2f} |")
-    mean = statistics.fmean(diffs)
-    if len(diffs) > 1:
-        half = stats.t.ppf(0.975, len(diffs) - 1) * statistics.stdev(diffs) / len(diffs) ** 0.5
-        interval = f", 95% interval [{mean - half:+.3f}, {mean + half:+.3f}] (t over the {len(diffs)} pairs)"
-    else:
-        interval = ""
+    mean, interval = statistics.fmean(diffs), mean_interval(diffs)
+    per_method, moved = [], []
+    for method in dict.fromkeys(ref["method"] for ref, _ in matched):
+        own = [d for (ref, _), d in zip(matched, diffs) if ref["method"] == method]
+        per_method.append(f"{method} {statistics.fmean(own):+.3f}{mean_interval(own)}")
+        if len(own) > 1 and abs(statistics.fmean(own)) > t_half(own):
+            moved.append(f"{method}'s ({statistics.fmean(own):+.3f})")
+    caveat = (f"The interval of {' and '.join(moved)} excludes 0: the fast path moved that method's final success "
+              "on these tasks, so a comparison between the methods on the fast path can differ from the same "
+              "comparison in float32 by about as much; suites on the fast path say so where they compare them."
+              if moved else "No method's interval excludes 0.")
     passed = abs(mean) <= MARGIN and not outside and len(matched) == n_cells
     verdict = ("**The fast path passes**" if passed else
                f"**Not yet decided**: {n_cells - len(matched)} cells to go" if len(matched) < n_cells and
@@ -88,6 +106,8 @@ def section(matched: list[tuple[dict, dict]], n_cells: int) -> str:
         "",
         f"Mean paired difference in final success (fast - float32): {mean:+.3f}{interval}; the margin is "
         f"+-{MARGIN}. Fast cells outside their float32 cell's interval: {', '.join(outside) or 'none'}. {verdict}.",
+        "",
+        f"By method (not part of the criterion): {'; '.join(per_method)}. {caveat}",
         "",
         "What the paths cost is measured side by side on one day under \"A benchmark cell\"; these cells' own "
         "seconds are not a timing (the machine did other work while they ran).",

@@ -27,6 +27,14 @@ TEXT = {
         "training seeds), and over the tasks with a 95% interval that counts that spread (Welch, as in "
         "results.md; - where a task has fewer than 2 seeds on a side). **Bold**: the interval excludes 0."
     ),
+    "float32": (
+        "The ablations run on the fast path; cpu8 ran the same cells (task, method, seed, data, budget) in float32. "
+        "Here, per method, the unswept cells done on both against each other: the fast path's check "
+        "([performance.md](performance.md#the-fast-path-against-float32)) found DP3's seed-0 cells lower on it "
+        "than in float32 and BridgePolicy's not, which would make BridgePolicy-DP3 contrasts on the fast path "
+        "lean to BridgePolicy; these pairs say whether that holds over more seeds. **Bold**: the interval "
+        "excludes 0."
+    ),
     "rows_contrast": (
         "{first} minus {second} at each column over the tasks, with the spread between seeds (as above)."
     ),
@@ -178,6 +186,36 @@ def _borrowed(suite: Suite, records: list[dict[str, Any]], plan: dict[str, Cell]
             for name, cells in sorted(other.items())]
 
 
+def against_float32(suite: Suite, records: list[dict[str, Any]], reference: list[dict[str, Any]]) -> list[str]:
+    """The section comparing the unswept cells here (fast path) with the same cells of cpu8 (float32): per method,
+    the mean paired difference in final success and its 95% t interval."""
+    from scipy import stats
+
+    ref = {(r["task"], r["method"], r["seed"]): r for r in reference if not r.get("sweep")}
+    lines = ["## The default cells against cpu8's float32 cells", "", TEXT["float32"], "",
+             table_row(["method", "pairs", "mean fast - float32", "95% interval", "fast mean", "float32 mean"]),
+             "|---|---|---|---|---|---|"]
+    found = False
+    for method in suite.methods:
+        pairs = [(r, ref[k]) for r in records if not r["sweep"] and r["method"] == method
+                 and (k := (r["task"], r["method"], r["seed"])) in ref]
+        if not pairs:
+            continue
+        found = True
+        diffs = [a["final_success_rate"] - b["final_success_rate"] for a, b in pairs]
+        mean = float(np.mean(diffs))
+        half = (float(stats.t.ppf(0.975, len(diffs) - 1) * np.std(diffs, ddof=1) / len(diffs) ** 0.5)
+                if len(diffs) > 1 else None)
+        interval = "-"
+        if half is not None:
+            interval = f"[{mean - half:+.3f}, {mean + half:+.3f}]"
+            interval = f"**{interval}**" if abs(mean) > half else interval
+        lines.append(table_row([method, str(len(pairs)), f"{mean:+.3f}", interval,
+                                f"{np.mean([a['final_success_rate'] for a, _ in pairs]):.2f}",
+                                f"{np.mean([b['final_success_rate'] for _, b in pairs]):.2f}"]))
+    return lines + [""] if found else []
+
+
 def load_ablation_records(results_dirs: list[Path]) -> dict[str, dict[str, Any]]:
     """cell id -> record over the folders (the first folder wins)."""
     seen: dict[str, dict[str, Any]] = {}
@@ -189,7 +227,8 @@ def load_ablation_records(results_dirs: list[Path]) -> dict[str, dict[str, Any]]
 
 def write_ablation_report(suite: Suite, results_dirs: list[Path], out_md: Path) -> Path:
     """docs/ablations.md: a table for each of the suite's ``axes`` (every axis, for the registered suites: they
-    share their cells)."""
+    share their cells), and, where a ``cpu8`` folder stands beside the first results folder, the default cells
+    against cpu8's float32 cells."""
     axes = list(suite.axes)
     records = load_ablation_records(results_dirs)
     known = {c.id for a in axes for c in a.cells()}
@@ -223,4 +262,7 @@ def write_ablation_report(suite: Suite, results_dirs: list[Path], out_md: Path) 
     img_dir = out_md.parent / "img"
     for axis in axes:
         lines += axis_section(axis, records, img_dir)
+    float32 = [d.parent / "cpu8" for d in results_dirs if (d.parent / "cpu8").is_dir()]
+    if float32:
+        lines += against_float32(suite, mine, [r for d in float32[:1] for r in load_results(d)])
     return write_page(out_md, lines)
