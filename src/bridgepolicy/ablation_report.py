@@ -141,9 +141,20 @@ def axis_section(axis: Axis, records: dict[str, dict[str, Any]], img_dir: Path) 
     return lines + [""]
 
 
+def _numeric(columns: list[str]) -> list[float] | None:
+    try:
+        return [float(c) for c in columns]
+    except ValueError:
+        return None
+
+
 def _plot(axis: Axis, table, png: Path) -> None:
-    """Bars per column (mean over seeds), a circle per seed, grouped by task (and row)."""
+    """A numeric axis of three or more values (alpha, demonstrations, sampling steps): success against the value,
+    a line per task (and row); otherwise bars per column (mean over seeds), a circle per seed, grouped by task."""
     columns, rows = _columns(axis), axis.rows
+    values = _numeric(columns)
+    if values is not None and len(values) >= 3:
+        return _plot_lines(axis, table, png, values)
     groups = [(t, r) for r in rows for t in axis.tasks]
     width = 0.8 / len(columns)
     x = np.arange(len(groups))
@@ -164,6 +175,29 @@ def _plot(axis: Axis, table, png: Path) -> None:
                   frameon=False)
         ax.set_title(f"ablate-{axis.name}: final success, mean over seeds (bars) and each seed (circles); the default "
                      "outlined", fontsize=10, pad=30)
+
+
+def _plot_lines(axis: Axis, table, png: Path, values: list[float]) -> None:
+    columns, rows = _columns(axis), axis.rows
+    styles = ["-", "--", ":", "-."]
+    with figure(png, (7, 4.2)) as (fig, ax):
+        for i, row in enumerate(rows):
+            for j, task in enumerate(axis.tasks):
+                pts = [(x, np.mean(v), len(v)) for x, col in zip(values, columns)
+                       if (v := _rates(table.get((task, row, col), [])))]
+                if pts:
+                    xs, ys, _ = zip(*pts)
+                    ax.plot(xs, ys, styles[i % len(styles)], marker="o", ms=4, color=f"C{j}",
+                            label=f"{task}" + (f" ({row})" if row else ""))
+        ax.set_xscale("log" if min(values) > 0 else "symlog", **({} if min(values) > 0 else {"linthresh": 0.5}))
+        ax.set_xticks(values)
+        ax.set_xticklabels(columns)
+        ax.axvline(values[columns.index(axis.default)], color="grey", lw=0.8, ls=":")
+        ax.set_xlabel(axis.title.split(" (")[0])
+        ax.set_ylabel("final success rate (mean over seeds)")
+        ax.set_ylim(0, 1.05)
+        ax.legend(fontsize=7, ncol=2, frameon=False)
+        ax.set_title(f"ablate-{axis.name}: the default dotted", fontsize=10)
 
 
 def _borrowed(suite: Suite, records: list[dict[str, Any]], plan: dict[str, Cell]) -> list[str]:
