@@ -25,8 +25,10 @@ def test_the_ablation_plan_runs_each_shared_cell_once_and_the_decisive_axes_firs
     # the default BridgePolicy cell of pick-place-wall, seed 0, stands in nine axes (all but demos) and runs once
     default = "pick-place-wall__BridgePolicy__seed0"
     assert sum(default in {c.id for c in a.cells()} for a in AXES) == 9 and ids.count(default) == 1
-    heads = [c.id for c in get_axis("heads").cells()]
-    assert ids[:len(heads)] == heads  # heads first, then fusion and aligner; NFE last
+    # the decisive axes (heads, fusion, aligner) first, seed by seed across the three; NFE last
+    decisive = {c.id for name in ("heads", "fusion", "aligner") for c in get_axis(name).cells()}
+    assert set(ids[:len(decisive)]) == decisive and len(decisive) == 81
+    assert [c.seed for c in plan[:len(decisive)]] == sorted(c.seed for c in plan[:len(decisive)])
     assert all(c.eval_only for c in plan[-72:])
     every_view = {c.id for name, s in SUITES.items() if name != "ablations" for c in cells(s)}
     assert every_view == set(ids) and {s.results_folder for s in SUITES.values()} == {"ablations"}

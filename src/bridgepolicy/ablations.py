@@ -152,8 +152,16 @@ def axes_suite(name: str, axes: list[Axis], description: str, train: dict[str, A
                report: list[Axis] | None = None, **fields: Any) -> Suite:
     """A suite of the axes' cells (a cell that two axes share once), on ``train`` (default: ``PROTOCOL``), whose
     report has a table for each axis of ``report`` (default: ``axes``), its results in results/ablations unless
-    ``fields`` say otherwise."""
-    plan = list(dict.fromkeys(c for a in axes for c in a.cells()))
+    ``fields`` say otherwise.
+
+    The cells run the decisive axes first, then the other trained ones, then the evaluation-only ones; within
+    each of the three, seed-major across the axes, so that a partial run holds every axis of the group at its
+    first seeds."""
+    def group(a: Axis) -> int:
+        return 2 if a.eval_only else 0 if a.name in DECISIVE else 1
+
+    order = sorted(((group(a), c.seed, i, k), c) for i, a in enumerate(axes) for k, c in enumerate(a.cells()))
+    plan = list(dict.fromkeys(c for _, c in order))
     fields = {"folder": "ablations", "axes": tuple(axes if report is None else report), **fields}
     return Suite(name=name, tasks=tuple(dict.fromkeys(c.task for c in plan)),
                  methods=tuple(dict.fromkeys(c.method for c in plan)), seeds=tuple(sorted({c.seed for c in plan})),
