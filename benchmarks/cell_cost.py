@@ -53,8 +53,10 @@ def checkout(rev: str, root: Path) -> Path:
     return tree / "src"
 
 
-def run_path(name: str, cell_ids: list[str], root: Path, baseline: str) -> tuple[list[dict], float]:
-    """Run the cells on one path; their result records and the wall seconds of the whole bench run."""
+def run_path(name: str, cell_ids: list[str], root: Path, baseline: str, reuse: bool = False
+             ) -> tuple[list[dict], float | None]:
+    """Run the cells on one path; their result records and the wall seconds of the whole bench run (None for a
+    path whose cells ``reuse`` took from an earlier run in ``root``)."""
     path = PATHS[name]
     settings = path["settings"]
     sweep = [arg for k, v in settings.items() for arg in ("--sweep", f"{k}={json.dumps(v) if not isinstance(v, str) else v}")]
@@ -71,15 +73,27 @@ def run_path(name: str, cell_ids: list[str], root: Path, baseline: str) -> tuple
         cmd += ["--jobs", str(path["jobs"])]
     tag = "".join(f"__{k}={v}" for k, v in settings.items())
     files = [work / "results" / "cpu8" / f"{c}{tag}.json" for c in cell_ids]
+    if reuse and all(f.exists() for f in files):  # the file's time stands in for a record without its end
+        return [{"finished_at": f.stat().st_mtime, **json.loads(f.read_text())} for f in files], None
     if done := [f for f in files if f.exists()]:
         raise SystemExit(f"{done[0]} is there from an earlier run: a cost is the wall time of a run that does every "
-                         "cell, so give a --root without it (or none: a new temporary folder)")
+                         "cell, so give a --root without it (or none: a new temporary folder), or --reuse-done")
     t0 = time.perf_counter()
     out = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     wall = time.perf_counter() - t0
     if out.returncode:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stdout[-3000:]}")
     return [json.loads(f.read_text()) for f in files], wall
+
+
+def _when(records: list[dict]) -> str:
+    """When a path's cells ran: from the first start to the last end, by their records' clocks."""
+    import datetime
+
+    start = min(r["finished_at"] - r["cell_seconds"] for r in records)
+    end = max(r["finished_at"] for r in records)
+    fmt = lambda t: datetime.datetime.fromtimestamp(t, datetime.timezone.utc).strftime("%Y-%m-%d %H:%M")  # noqa: E731
+    return f"{fmt(start)} to {fmt(end)[-5:]} UTC"
 
 
 def cost_row(name: str, records: list[dict], wall: float) -> str:
@@ -107,7 +121,9 @@ def main() -> None:
     ap.add_argument("--baseline", default=BASELINE, help="the commit whose code the base path runs")
     ap.add_argument("--out", default="docs/performance.md")
     ap.add_argument("--root", help="scratch folder (default: a new temporary one); it must not hold these cells "
-                    "done already (their demonstrations are reused)")
+                    "done already (their demonstrations are reused), unless --reuse-done")
+    ap.add_argument("--reuse-done", action="store_true", help="take a path whose cells are all done in --root from "
+                    "its records (a run that stopped part way), and say so in the table")
     args = ap.parse_args()
     from bridgepolicy.bench import dataset_for, get_suite
 
@@ -115,15 +131,23 @@ def main() -> None:
     root.mkdir(parents=True, exist_ok=True)
     for task in sorted({c.split("__")[0] for c in args.cells}):  # collected once, outside every timing
         dataset_for(get_suite("cpu8"), task, root / "data")
-    rows, walls = [], {}
+    rows, walls, reused = [], {}, []
     for name in args.paths:
-        records, walls[name] = run_path(name, args.cells, root, args.baseline)
+        records, wall = run_path(name, args.cells, root, args.baseline, args.reuse_done)
+        if wall is None:  # an earlier run's: its cells ran one after the other, or side by side with a span
+            reused.append(f"`{name}` ({_when(records)})")
+            wall = (max(r["finished_at"] for r in records) - min(r["started_at"] for r in records)
+                    if PATHS[name]["jobs"] > 1 else sum(r["cell_seconds"] for r in records))
+        else:
+            records = [{"finished_at": time.time(), **r} for r in records]  # the base code writes no times
+            print(f"{name}: {_when(records)}", flush=True)
+        walls[name] = wall
         rows.append(cost_row(name, records, walls[name]))
         print(rows[-1], flush=True)
     first, last = args.paths[0], args.paths[-1]
     lines = [
         f"Made by `.venv/bin/python benchmarks/cell_cost.py --cells {' '.join(args.cells)} --paths "
-        f"{' '.join(args.paths)}`: the cells of `cpu8` (2000 steps, batch 64, 256 points, evaluations of 20 "
+        f"{' '.join(args.paths)}{' --reuse-done' if args.reuse_done else ''}`: the cells of `cpu8` (2000 steps, batch 64, 256 points, evaluations of 20 "
         "episodes at step 1000 and at the end), each path's run by one `bridgepolicy bench` in a fresh process, one "
         "path after the other. `base` is the code at commit " + args.baseline + " in float32 (what cpu8's cells "
         "cost), `fast` the fast path as the bench runs it (see the script's docstring for the others). "
@@ -139,6 +163,10 @@ def main() -> None:
         f"`{last}` against `{first}`: {walls[first] / walls[last]:.2f}x the cells per hour.",
         "",
     ]
+    if reused:
+        lines[-1:-1] = [f"Paths from an earlier invocation in the same scratch folder: {', '.join(reused)}; their "
+                        "machine minutes are the sum of their cells' seconds (one at a time) or the span of their cells "
+                        "(side by side), not a process's wall time.", ""]
     print(lines[-2], flush=True)
     out = replace_section(args.out, SECTION, "\n".join(lines))
     print(f"wrote {out}")

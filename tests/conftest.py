@@ -1,9 +1,9 @@
 import pytest
 import torch
 
-from bridgepolicy.policies import make_policy
+from bridgepolicy.policies import POLICIES, make_policy
 
-HEADS = ["bridge", "diffusion", "flow", "regression"]
+HEADS = list(POLICIES)  # every head, the aligned ones included
 
 # A small stack for fast tests; the shapes of the real ones (9-dim state, 4-dim action, 2 obs steps).
 SMALL = dict(

@@ -115,8 +115,10 @@ def _smoke_axes():
 def test_a_smoke_ablation_runs_evaluates_saved_policies_and_reports_the_files_numbers(tmp_path, capsys):
     axes, suite = _smoke_axes()
     results, data, runs = tmp_path / "results", tmp_path / "data", tmp_path / "runs"
-    done = run_suite(suite, results, data, runs)
+    done = run_suite(suite, results, data, runs, jobs=2)  # two worker processes: the training cells, then the rest
     assert sorted(r["cell"] for r in done) == sorted(c.id for c in cells(suite)) and len(done) == 5
+    trained, evaluated = [r for r in done if not r.get("evaluates")], [r for r in done if r.get("evaluates")]
+    assert max(r["finished_at"] for r in trained) <= min(r["started_at"] for r in evaluated)
     by_cell = {r["cell"]: r for r in done}
     nfe1 = by_cell["reach__BridgePolicy__seed0__nfe1"]
     assert nfe1["evaluates"] == "reach__BridgePolicy__seed0"

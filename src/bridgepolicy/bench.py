@@ -466,8 +466,8 @@ def run_suite(
     if jobs == 1:
         return [rec for phase in phases
                 for rec in _run_cells(suite, phase, len(numbered), results_dir, data_dir, work_dir, deadline, minutes)]
-    for key in dict.fromkeys((c.task, *cell_data(suite, c)) for c in trains + evals):  # here, not in two workers
-        dataset_for(suite, *key, data_dir)
+    for task, episodes, n_points in dict.fromkeys((c.task, *cell_data(suite, c)) for c in trains + evals):
+        dataset_for(suite, task, data_dir, episodes, n_points)  # collected here, not by two workers at once
     most = max(threads)
     busy = f" ({jobs} x {most} threads on {os.cpu_count()} cores: more threads than cores)" \
         if most and jobs * most > (os.cpu_count() or 1) else ""

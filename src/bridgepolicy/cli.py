@@ -57,13 +57,13 @@ def _info(args: argparse.Namespace) -> int:
     from bridgepolicy.policies import POLICIES, make_policy
 
     print("parameters (state_dim 9, action_dim 4, horizon 8, n_obs_steps 2, 512 points)")
-    print(f"{'head':<12}{'unet':<8}{'total':>14}{'unet':>14}{'encoder':>12}{'aligner':>10}")
+    print(f"{'head':<20}{'unet':<8}{'total':>14}{'unet':>14}{'encoder':>12}{'aligner':>10}")
     for preset in UNET_PRESETS:
         for head in POLICIES:
             p = make_policy(head, unet=preset)
             aligner = p.num_parameters(p.aligner) if hasattr(p, "aligner") else 0
             print(
-                f"{head:<12}{preset:<8}{p.num_parameters():>14,}{p.num_parameters(p.unet):>14,}"
+                f"{head:<20}{preset:<8}{p.num_parameters():>14,}{p.num_parameters(p.unet):>14,}"
                 f"{p.num_parameters(p.encoder):>12,}{aligner:>10,}"
             )
     return 0
