@@ -274,14 +274,12 @@ def write_ablation_report(suite: Suite, results_dirs: list[Path], out_md: Path) 
     lines = [
         "# Ablations: which part of BridgePolicy carries its gain", "",
         suite.description, "",
-        f"Cells done: {len(mine)} of {len(known)} ({len(trained)} trained, {len(mine) - len(trained)} evaluation-only)."
-        " "
-        "Made by `bridgepolicy bench --suite ablations` (one axis: `--suite ablate-NAME`) and `bridgepolicy "
+        f"Cells done: {len(mine)} of {len(known)} ({len(trained)} trained, {len(mine) - len(trained)} "
+        "evaluation-only). Made by `bridgepolicy bench --suite ablations` (one axis: `--suite ablate-NAME`) and `bridgepolicy "
         "bench-report --suite ablations`; a table with cells missing says how many it holds.", "",
         "## Protocol", "",
-        f"- demonstrations: {suite.episodes} expert episodes per task (seeds from 0), {suite.n_points} points, shared "
-        "by "
-        "every variant and seed but where the axis varies them (demonstrations, points);",
+        f"- demonstrations: {suite.episodes} expert episodes per task (seeds from 0), {suite.n_points} points, "
+        "shared by every variant and seed but where the axis varies them (demonstrations, points);",
         *(["- demonstration fingerprints of those sets: " + ", ".join(f"{t} `{fp}`" for t, fp in fingerprints.items())
            + ";"] if fingerprints else []),
         f"- training: preset `{suite.preset}` with {json.dumps(suite.train)}: the same for every variant; a "
