@@ -15,7 +15,7 @@ from bridgepolicy.ablations import Axis
 from bridgepolicy.bench import Cell, Suite, cell_config, load_results
 from bridgepolicy.bench_report import (
     compute_cost, dataset_fingerprints, difference_interval, evaluation_words, fmt_seeds, seed_spread_difference,
-    paper_ablations, table_row, write_page,
+    paper_ablations, pooled_successes, table_row, write_page,
 )
 from bridgepolicy.viz import figure
 
@@ -57,15 +57,6 @@ def _rates(recs: list[dict]) -> list[float]:
     return [r["final_success_rate"] for r in recs if r.get("final_success_rate") is not None]
 
 
-def _pooled(recs: list[dict]) -> tuple[int, int]:
-    k = n = 0
-    for r in recs:
-        episodes = int(r["config"]["eval"]["episodes"])
-        k += int(round(r["final_success_rate"] * episodes))
-        n += episodes
-    return k, n
-
-
 def _interval_text(d: float, lo: float, hi: float) -> str:
     text = f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]"
     return f"**{text}**" if lo > 0 or hi < 0 else text
@@ -83,7 +74,7 @@ def _paired(table, axis: Axis, row_a: str, col_a: str, row_b: str, col_b: str) -
         if not a or not b:
             cells.append("-")
             continue
-        cells.append(_interval_text(*difference_interval(*_pooled(a), *_pooled(b))))
+        cells.append(_interval_text(*difference_interval(*pooled_successes(a), *pooled_successes(b))))
         ours[task], theirs[task] = _rates(a), _rates(b)
     over = "-"
     if len(ours) == len(axis.tasks):
@@ -265,7 +256,8 @@ def write_ablation_report(suite: Suite, results_dirs: list[Path], out_md: Path) 
     against cpu8's float32 cells."""
     axes = list(suite.axes)
     records = load_ablation_records(results_dirs)
-    known = {c.id for a in axes for c in a.cells()}
+    plan = {c.id: c for a in axes for c in a.cells()}
+    known = set(plan)
     mine = [r for cid, r in records.items() if cid in known]
     _, episodes = evaluation_words(suite)
     fingerprints = dataset_fingerprints([r for r in mine if r["dataset"]["episodes"] == suite.episodes
@@ -285,7 +277,7 @@ def write_ablation_report(suite: Suite, results_dirs: list[Path], out_md: Path) 
         f"- training: preset `{suite.preset}` with {json.dumps(suite.train)}: the same for every variant; a "
         "variant changes only what its column names;",
         f"- evaluation: {episodes}; **final** success (the last checkpoint) throughout;",
-        *_borrowed(suite, mine, {c.id: c for a in axes for c in a.cells()}),
+        *_borrowed(suite, mine, plan),
         *compute_cost(suite, trained),
         "- the paper's numbers are on its own tasks (Adroit, DexArt and other MetaWorld tasks) at 3000 epochs; "
         "they are given beside ours for the direction of each effect, not as a target for these cells.",

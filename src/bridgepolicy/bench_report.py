@@ -323,15 +323,20 @@ def _summary(suite: Suite, records: list[dict], groups: dict[str, list[str]]) ->
     return lines + [""]
 
 
-def _pooled(records: list[dict], method: str, task: str) -> tuple[int, int]:
-    """(successes, episodes) of the final evaluations of a method on a task, summed over seeds."""
+def pooled_successes(records: list[dict]) -> tuple[int, int]:
+    """(successes, episodes) of the records' final evaluations, summed (over seeds, say)."""
     k = n = 0
     for r in records:
-        if r["method"] == method and r["task"] == task and r.get("final_success_rate") is not None:
+        if r.get("final_success_rate") is not None:
             episodes = int(r["config"]["eval"]["episodes"])
             k += int(round(r["final_success_rate"] * episodes))
             n += episodes
     return k, n
+
+
+def _pooled(records: list[dict], method: str, task: str) -> tuple[int, int]:
+    """(successes, episodes) of the final evaluations of a method on a task, summed over seeds."""
+    return pooled_successes([r for r in records if r["method"] == method and r["task"] == task])
 
 
 def difference_interval(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float, float]:
