@@ -18,15 +18,17 @@ def obs_of(batch):
 
 
 @pytest.mark.parametrize("head", HEADS)
-def test_forward_gives_a_finite_loss_whose_gradient_reaches_the_encoder_and_unet(head, batch):
+def test_forward_gives_a_finite_loss_whose_gradient_reaches_the_encoder_and_the_heads_networks(head, batch):
     p = small_policy(head)
     loss, metrics = p(batch)
     assert loss.dim() == 0 and torch.isfinite(loss)
     assert metrics["loss"].dim() == 0 and not metrics["loss"].requires_grad  # read without a sync per step
     assert metrics["loss"].item() == pytest.approx(loss.item())
     loss.backward()
-    for part in (p.encoder, p.unet):
-        assert any(q.grad is not None and q.grad.abs().sum() > 0 for q in part.parameters())
+    # the U-Net, or for a head without one (VITA) each of its own networks
+    own = [p.unet] if p.uses_unet else [m for m in p.children() if m is not p.encoder and p.num_parameters(m)]
+    for part in (p.encoder, *own):
+        assert any(q.grad is not None and q.grad.abs().sum() > 0 for q in part.parameters()), type(part).__name__
 
 
 def test_bridge_loss_trains_the_aligner_through_z_obs_and_clip(batch):

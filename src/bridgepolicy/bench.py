@@ -41,6 +41,7 @@ METHODS: dict[str, dict[str, Any]] = {
     # the paper's Table 5: DP3's head and the regression head with BridgePolicy's aligner (z_obs in the condition)
     "DP3+aligner": {"head": "diffusion-aligned"},
     "Regression+aligner": {"head": "regression-aligned"},
+    "VITA": {"head": "vita"},
 }
 
 # Sweep keys that choose the demonstrations rather than the training config: the suite's fields of that name.

@@ -62,8 +62,9 @@ def _info(args: argparse.Namespace) -> int:
         for head in POLICIES:
             p = make_policy(head, unet=preset)
             aligner = p.num_parameters(p.aligner) if hasattr(p, "aligner") else 0
+            unet = p.num_parameters(p.unet) if p.unet is not None else 0
             print(
-                f"{head:<20}{preset:<8}{p.num_parameters():>14,}{p.num_parameters(p.unet):>14,}"
+                f"{head:<20}{preset:<8}{p.num_parameters():>14,}{unet:>14,}"
                 f"{p.num_parameters(p.encoder):>12,}{aligner:>10,}"
             )
     return 0

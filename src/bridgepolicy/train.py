@@ -344,7 +344,8 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
     total = config.epochs * steps_per_epoch if config.epochs else config.steps
     eval_every = config.eval.every_steps or config.eval.every_epochs * steps_per_epoch
 
-    policy.unet.autocast = config.precision != "bf16-encoders"
+    if policy.unet is not None:
+        policy.unet.autocast = config.precision != "bf16-encoders"
     opt = torch.optim.AdamW(policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay,
                             **({"fused": True} if config.fused_adamw else {}))
     from diffusers.optimization import get_scheduler

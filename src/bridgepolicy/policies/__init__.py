@@ -15,10 +15,11 @@ from bridgepolicy.policies.bridge import BridgeConfig, BridgePolicy
 from bridgepolicy.policies.diffusion import DiffusionConfig, DiffusionPolicy
 from bridgepolicy.policies.flow import FlowConfig, FlowPolicy
 from bridgepolicy.policies.regression import RegressionConfig, RegressionPolicy
+from bridgepolicy.policies.vita import VitaConfig, VitaPolicy
 
 POLICIES: dict[str, type[Policy]] = {
     cls.name: cls for cls in (BridgePolicy, DiffusionPolicy, FlowPolicy, RegressionPolicy, AlignedDiffusionPolicy,
-                              AlignedRegressionPolicy)
+                              AlignedRegressionPolicy, VitaPolicy)
 }
 
 
@@ -40,7 +41,8 @@ def make_policy(head: str, config: PolicyConfig | None = None, **overrides: Any)
 __all__ = [
     "AlignedDiffusionConfig", "AlignedDiffusionPolicy", "AlignedRegressionConfig", "AlignedRegressionPolicy",
     "POLICIES", "Policy", "PolicyConfig", "BridgeConfig", "BridgePolicy", "DiffusionConfig", "DiffusionPolicy",
-    "FlowConfig", "FlowPolicy", "NonFiniteActionError", "RegressionConfig", "RegressionPolicy", "load_policy",
+    "FlowConfig", "FlowPolicy", "NonFiniteActionError", "RegressionConfig", "RegressionPolicy", "VitaConfig", "VitaPolicy",
+    "load_policy",
     "make_config",
     "make_policy", "policy_types",
 ]

@@ -2,7 +2,7 @@
 
 A policy owns the shared stack (observation encoder, 1-D U-Net, normalizer). A head subclass only says
 how it builds its training target (``compute_loss``) and how it samples (``generate``), both in
-normalised units. Everything a user touches lives here:
+normalised units; a head with networks of its own in place of the U-Net says so (``uses_unet = False``). Everything a user touches lives here:
 
 * ``forward(batch) -> (loss, metrics)`` for training;
 * ``predict_action_chunk(obs) -> (B, H, Da)`` in the units of the data;
@@ -113,6 +113,8 @@ class Policy(nn.Module):
 
     name: ClassVar[str]
     config_class: ClassVar[type[PolicyConfig]]
+    uses_unet: ClassVar[bool] = True
+    """False for a head whose own networks replace the shared U-Net (VITA): ``self.unet`` is then None."""
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -124,8 +126,8 @@ class Policy(nn.Module):
         self.config = config
         c = config
         self.encoder = ObservationEncoder(c.state_dim, c.point_channels, c.n_obs_steps, c.encoder)
-        self.unet = ConditionalUnet1D(c.action_dim, self.encoder.out_dim + self.extra_cond_dim(), c.unet,
-                                      input_dim=unet_input_dim)
+        self.unet = (ConditionalUnet1D(c.action_dim, self.encoder.out_dim + self.extra_cond_dim(), c.unet,
+                                       input_dim=unet_input_dim) if self.uses_unet else None)
         self.normalizer = MinMaxNormalizer(
             {"action": c.action_dim, "state": c.state_dim, "point_cloud": c.point_channels}
         )
@@ -245,7 +247,8 @@ class Policy(nn.Module):
                                       check=lambda frame: self.check_observation(frame, stacked=False))
 
     def num_parameters(self, module: nn.Module | None = None) -> int:
-        return sum(p.numel() for p in (module or self).parameters())
+        """The parameters of ``module`` (the whole policy if not given)."""
+        return sum(p.numel() for p in (self if module is None else module).parameters())
 
     # -- checkpoints --------------------------------------------------------------------------------
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
