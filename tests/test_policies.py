@@ -10,7 +10,7 @@ import torch
 from bridgepolicy.policies import BridgePolicy, DiffusionPolicy, Policy, load_policy, make_config, make_policy
 from conftest import HEADS, make_batch, small_policy
 
-OBS_KEYS = ("observation.state", "observation.point_cloud")
+OBS_KEYS = ("observation.state", "observation.point_cloud", "observation.image")
 
 
 def obs_of(batch):
@@ -194,10 +194,11 @@ def test_an_input_far_outside_the_training_range_is_refused_naming_it(head, batc
     with pytest.raises(ValueError, match=r"'observation.state' channel 5 is 1e\+20, far outside the training range "
                                          r"\[-?\d"):
         p.predict_action_chunk(obs)
-    obs = {k: v.clone() for k, v in obs_of(batch).items()}
-    obs["observation.point_cloud"][0, 0, 7] = torch.tensor([0.0, -3e4, 0.0])
-    with pytest.raises(ValueError, match=r"'observation.point_cloud' channel 1 is -30000, far outside"):
-        p.select_action(obs)
+    if "observation.point_cloud" in p.observation_keys:
+        obs = {k: v.clone() for k, v in obs_of(batch).items()}
+        obs["observation.point_cloud"][0, 0, 7] = torch.tensor([0.0, -3e4, 0.0])
+        with pytest.raises(ValueError, match=r"'observation.point_cloud' channel 1 is -30000, far outside"):
+            p.select_action(obs)
     # out of range by less than the limit: used as it is
     obs = {k: v.clone() for k, v in obs_of(batch).items()}
     state_max = p.normalizer.state_max.clone()

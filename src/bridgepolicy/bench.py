@@ -42,6 +42,7 @@ METHODS: dict[str, dict[str, Any]] = {
     "DP3+aligner": {"head": "diffusion-aligned"},
     "Regression+aligner": {"head": "regression-aligned"},
     "VITA": {"head": "vita"},
+    "DP": {"head": "dp"},  # Diffusion Policy on RGB images: DP3's head and U-Net, a ResNet-18 for the cloud
 }
 
 # Sweep keys that choose the demonstrations rather than the training config: the suite's fields of that name.

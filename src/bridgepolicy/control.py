@@ -16,7 +16,7 @@ import torch
 
 from bridgepolicy.keys import OBSERVATION_KEYS, STATE
 
-Frame = dict[str, Any]  # {STATE: (B, Ds), POINT_CLOUD: (B, N, C)}, torch tensors or numpy arrays
+Frame = dict[str, Any]  # {STATE: (B, Ds), POINT_CLOUD: (B, N, C) or IMAGE: (B, H, W, 3)}, tensors or arrays
 
 
 def _own(x: Any) -> Any:
@@ -58,14 +58,14 @@ class ActionChunker:
         if self.history and B != self.batch_size:
             raise ValueError(f"the observation holds {B} environments but the history holds {self.batch_size}: "
                              "call reset() before changing the batch size")
-        frame = {k: _own(frame[k]) for k in OBSERVATION_KEYS}
+        frame = {k: _own(v) for k, v in frame.items() if k in OBSERVATION_KEYS}
         if not self.history:
             self.history.extend([frame] * self.n_obs_steps)
         self.history.append(frame)
 
     def stacked(self) -> Frame:
         """The history as one observation: {STATE: (B, To, Ds), POINT_CLOUD: (B, To, N, C)}."""
-        return {k: _stack([h[k] for h in self.history]) for k in OBSERVATION_KEYS}
+        return {k: _stack([h[k] for h in self.history]) for k in self.history[0]}
 
     def push_chunk(self, chunk: Any) -> None:
         """Queue the actions of a chunk (B, H, Da) that follow the last observed step."""

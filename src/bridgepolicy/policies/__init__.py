@@ -14,12 +14,13 @@ from bridgepolicy.policies.base import NonFiniteActionError, Policy, PolicyConfi
 from bridgepolicy.policies.bridge import BridgeConfig, BridgePolicy
 from bridgepolicy.policies.diffusion import DiffusionConfig, DiffusionPolicy
 from bridgepolicy.policies.flow import FlowConfig, FlowPolicy
+from bridgepolicy.policies.image_diffusion import ImageDiffusionConfig, ImageDiffusionPolicy
 from bridgepolicy.policies.regression import RegressionConfig, RegressionPolicy
 from bridgepolicy.policies.vita import VitaConfig, VitaPolicy
 
 POLICIES: dict[str, type[Policy]] = {
     cls.name: cls for cls in (BridgePolicy, DiffusionPolicy, FlowPolicy, RegressionPolicy, AlignedDiffusionPolicy,
-                              AlignedRegressionPolicy, VitaPolicy)
+                              AlignedRegressionPolicy, VitaPolicy, ImageDiffusionPolicy)
 }
 
 
@@ -41,7 +42,7 @@ def make_policy(head: str, config: PolicyConfig | None = None, **overrides: Any)
 __all__ = [
     "AlignedDiffusionConfig", "AlignedDiffusionPolicy", "AlignedRegressionConfig", "AlignedRegressionPolicy",
     "POLICIES", "Policy", "PolicyConfig", "BridgeConfig", "BridgePolicy", "DiffusionConfig", "DiffusionPolicy",
-    "FlowConfig", "FlowPolicy", "NonFiniteActionError", "RegressionConfig", "RegressionPolicy", "VitaConfig", "VitaPolicy",
+    "FlowConfig", "FlowPolicy", "ImageDiffusionConfig", "ImageDiffusionPolicy", "NonFiniteActionError", "RegressionConfig", "RegressionPolicy", "VitaConfig", "VitaPolicy",
     "load_policy",
     "make_config",
     "make_policy", "policy_types",

@@ -10,8 +10,9 @@ normalised units; a head with networks of its own in place of the U-Net says so 
 * ``reset()``; ``save_pretrained(dir)`` / ``from_pretrained(dir)`` (``config.json`` + ``model.safetensors``).
 
 Batch keys (``bridgepolicy.keys``): ``observation.state`` (B, To, Ds), ``observation.point_cloud``
-(B, To, N, C), ``action`` (B, H, Da). For ``select_action`` the observation may also be a single step:
-(B, Ds) and (B, N, C). The config owns the data windows (``horizon``, ``n_obs_steps``, ``n_action_steps``):
+(B, To, N, C), ``action`` (B, H, Da); a head that reads images (``observation_keys``) takes
+``observation.image`` (B, To, H, W, 3) in [0, 255] in place of the cloud. For ``select_action`` the
+observation may also be a single step: (B, Ds), (B, N, C), (B, H, W, 3). The config owns the data windows (``horizon``, ``n_obs_steps``, ``n_action_steps``):
 the training data is cut to ``config.windows``.
 """
 
@@ -33,7 +34,7 @@ from torch import nn
 
 from bridgepolicy.configs import Range, from_dict, read_json, to_dict, validate
 from bridgepolicy.control import ActionChunker
-from bridgepolicy.keys import ACTION, POINT_CLOUD, STATE
+from bridgepolicy.keys import ACTION, IMAGE, POINT_CLOUD, STATE
 from bridgepolicy.networks.encoders import EncoderConfig, ObservationEncoder
 from bridgepolicy.networks.unet import UNET_PRESETS, ConditionalUnet1D, UNetConfig
 from bridgepolicy.normalize import MinMaxNormalizer
@@ -115,6 +116,8 @@ class Policy(nn.Module):
     config_class: ClassVar[type[PolicyConfig]]
     uses_unet: ClassVar[bool] = True
     """False for a head whose own networks replace the shared U-Net (VITA): ``self.unet`` is then None."""
+    observation_keys: ClassVar[tuple[str, ...]] = (STATE, POINT_CLOUD)
+    """What the head reads: the state and the point cloud, or (DP) the state and the image."""
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -125,12 +128,13 @@ class Policy(nn.Module):
         super().__init__()
         self.config = config
         c = config
-        self.encoder = ObservationEncoder(c.state_dim, c.point_channels, c.n_obs_steps, c.encoder)
+        self.encoder = self.make_encoder()
         self.unet = (ConditionalUnet1D(c.action_dim, self.encoder.out_dim + self.extra_cond_dim(), c.unet,
                                        input_dim=unet_input_dim) if self.uses_unet else None)
-        self.normalizer = MinMaxNormalizer(
-            {"action": c.action_dim, "state": c.state_dim, "point_cloud": c.point_channels}
-        )
+        dims = {"action": c.action_dim, "state": c.state_dim}
+        if POINT_CLOUD in self.observation_keys:
+            dims["point_cloud"] = c.point_channels
+        self.normalizer = MinMaxNormalizer(dims)  # images are scaled by their fixed range, [0, 255]
         self._warned_few_points = False
         self.reset()
 
@@ -148,6 +152,15 @@ class Policy(nn.Module):
         """cond (B, Dc) -> normalised action chunk (B, H, Da)."""
         raise NotImplementedError
 
+    def make_encoder(self) -> nn.Module:
+        """The observation encoder (a module with ``out_dim``): DP3's point-cloud and state encoder."""
+        c = self.config
+        return ObservationEncoder(c.state_dim, c.point_channels, c.n_obs_steps, c.encoder)
+
+    def encode(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The normalised observation -> the condition (B, Dc)."""
+        return self.encoder(obs["point_cloud"], obs["state"])
+
     def extra_cond_dim(self) -> int:
         """Features a head adds to the encoder's condition before the U-Net reads it (0: none)."""
         return 0
@@ -161,15 +174,13 @@ class Policy(nn.Module):
         return next(self.parameters()).device
 
     def fit_normalizer(self, stats: dict[str, Any]) -> None:
-        """stats: samples (or min/max rows) of ``action``, ``observation.state``, ``observation.point_cloud``."""
-        pc = torch.as_tensor(np.asarray(stats[POINT_CLOUD]), dtype=torch.float32)
-        self.normalizer.fit(
-            {
-                "action": stats[ACTION],
-                "state": stats[STATE],
-                "point_cloud": pc[..., : self.config.point_channels],
-            }
-        )
+        """stats: samples (or min/max rows) of ``action``, ``observation.state`` and, for a head that reads
+        clouds, ``observation.point_cloud``."""
+        values = {"action": stats[ACTION], "state": stats[STATE]}
+        if "point_cloud" in self.normalizer.names:
+            pc = torch.as_tensor(np.asarray(stats[POINT_CLOUD]), dtype=torch.float32)
+            values["point_cloud"] = pc[..., : self.config.point_channels]
+        self.normalizer.fit(values)
 
     def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         obs = self._prepare_obs(batch, stacked=True)
@@ -179,8 +190,7 @@ class Policy(nn.Module):
         _check_shape(ACTION, action, (B, c.horizon, c.action_dim), "(B, horizon, action_dim)")
         _check_finite(ACTION, action)
         action = self.normalizer.normalize("action", action)
-        cond = self.encoder(obs["point_cloud"], obs["state"])
-        return self.compute_loss(action, cond, obs)
+        return self.compute_loss(action, self.encode(obs), obs)
 
     @torch.inference_mode()
     def predict_action_chunk(
@@ -192,8 +202,7 @@ class Policy(nn.Module):
         NonFiniteActionError if the chunk holds NaN or inf all the same: no such action leaves."""
         prepared = self._prepare_obs(obs, stacked=True)
         self._check_input_range(prepared)
-        cond = self.encoder(prepared["point_cloud"], prepared["state"])
-        chunk = self.normalizer.unnormalize("action", self.generate(cond, prepared, generator))
+        chunk = self.normalizer.unnormalize("action", self.generate(self.encode(prepared), prepared, generator))
         if not torch.isfinite(chunk).all():
             bad = int((~torch.isfinite(chunk)).sum())
             raise NonFiniteActionError(
@@ -209,6 +218,8 @@ class Policy(nn.Module):
         if not limit:
             return
         for name, key in (("state", STATE), ("point_cloud", POINT_CLOUD)):
+            if name not in self.normalizer.names:
+                continue
             x = prepared[name]
             worst = x.abs().reshape(-1, x.shape[-1]).amax(0)  # per channel
             if bool((worst > limit).any()):
@@ -295,13 +306,13 @@ class Policy(nn.Module):
 
     # -- validation ---------------------------------------------------------------------------------
     def check_observation(self, obs: dict[str, Any], stacked: bool = True) -> dict[str, torch.Tensor]:
-        """Check keys, shapes and values of an observation and fit its cloud to n_points; raises a ValueError,
-        TypeError or KeyError naming what is wrong. Returns float32 tensors on the policy's device:
-        {STATE: (B, To, Ds), POINT_CLOUD: (B, To, n_points, point_channels)}, or without the To axis
-        for a single step (``stacked=False``)."""
+        """Check keys, shapes and values of an observation (the keys the head reads, ``observation_keys``) and
+        fit its cloud to n_points; raises a ValueError, TypeError or KeyError naming what is wrong. Returns
+        float32 tensors on the policy's device: {STATE: (B, To, Ds), POINT_CLOUD: (B, To, n_points,
+        point_channels)} (or IMAGE: (B, To, H, W, 3)), or without the To axis for a single step
+        (``stacked=False``)."""
         c = self.config
         state = _as_tensor(obs, STATE, self.device)
-        pc = _as_tensor(obs, POINT_CLOUD, self.device)
         To = c.n_obs_steps
         lead, lead_text = ((To,), f"n_obs_steps={To}, ") if stacked else ((), "")
         if state.dim() != 2 + stacked or state.shape[1:] != (*lead, c.state_dim):
@@ -309,24 +320,46 @@ class Policy(nn.Module):
                 f"{STATE!r} must have shape (B, {lead_text}state_dim={c.state_dim}), got {tuple(state.shape)}"
             )
         B = state.shape[0]
+        _check_finite(STATE, state)
+        if IMAGE in self.observation_keys:
+            return {STATE: state, IMAGE: self._check_image(obs, B, lead, lead_text)}
+        pc = _as_tensor(obs, POINT_CLOUD, self.device)
         if pc.dim() != 3 + stacked or pc.shape[: 1 + stacked] != (B, *lead) or pc.shape[-1] < c.point_channels:
             raise ValueError(
                 f"{POINT_CLOUD!r} must have shape (B={B}, {lead_text}N, {c.point_channels} or more), "
                 f"got {tuple(pc.shape)}"
             )
-        _check_finite(STATE, state)
         _check_finite(POINT_CLOUD, pc)
         pc = pc[..., : c.point_channels]
         pc = self._fit_point_count(pc) if stacked else self._fit_point_count(pc[:, None])[:, 0]
         return {STATE: state, POINT_CLOUD: pc}
 
+    def _check_image(self, obs: dict[str, Any], B: int, lead: tuple[int, ...], lead_text: str) -> torch.Tensor:
+        """The image of an observation, checked: (B, *lead, H, W, 3) with values in [0, 255]."""
+        H, W = self.config.image_encoder.image_size
+        if IMAGE not in obs:
+            raise KeyError(f"missing key {IMAGE!r}: the {self.name} policy reads RGB images (B, {lead_text}{H}, {W}, 3); "
+                           f"got keys {sorted(obs)}")
+        image = _as_tensor(obs, IMAGE, self.device)
+        if tuple(image.shape) != (B, *lead, H, W, 3):
+            raise ValueError(f"{IMAGE!r} must have shape (B={B}, {lead_text}H={H}, W={W}, 3), got {tuple(image.shape)}"
+                             " (resize the camera's image to the policy's image_size)")
+        _check_finite(IMAGE, image)
+        lo, hi = float(image.min()), float(image.max())
+        if lo < 0 or hi > 255:
+            raise ValueError(f"{IMAGE!r} values must lie in [0, 255] (8-bit RGB), got [{lo:g}, {hi:g}]")
+        return image
+
     def _prepare_obs(self, obs: dict[str, Any], stacked: bool) -> dict[str, torch.Tensor]:
-        """``check_observation``, then normalised: {"state": (B, To, Ds), "point_cloud": (B, To, n_points, C)}."""
+        """``check_observation``, then normalised: {"state": (B, To, Ds), "point_cloud": (B, To, n_points, C)}
+        (or "image": (B, To, H, W, 3), as it is: its encoder scales it)."""
         checked = self.check_observation(obs, stacked)
-        return {
-            "state": self.normalizer.normalize("state", checked[STATE]),
-            "point_cloud": self.normalizer.normalize("point_cloud", checked[POINT_CLOUD]),
-        }
+        prepared = {"state": self.normalizer.normalize("state", checked[STATE])}
+        if POINT_CLOUD in checked:
+            prepared["point_cloud"] = self.normalizer.normalize("point_cloud", checked[POINT_CLOUD])
+        if IMAGE in checked:
+            prepared["image"] = checked[IMAGE]
+        return prepared
 
     def _fit_point_count(self, pc: torch.Tensor) -> torch.Tensor:
         N, want = pc.shape[2], self.config.n_points
