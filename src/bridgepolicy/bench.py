@@ -72,7 +72,8 @@ class Suite:
         return self.folder or self.name
 
 
-PAPER_COMPARISON = ("BridgePolicy", "DP3", "Simple DP3", "FlowPolicy")  # the heads of the paper's Table 1
+PAPER_COMPARISON = ("BridgePolicy", "DP3", "Simple DP3", "FlowPolicy")  # the heads of the paper's Table 1 ...
+TABLE1_METHODS = (*PAPER_COMPARISON, "DP", "VITA")  # ... and its two other baselines, DP on images and VITA
 
 
 # The fast path on a CPU (docs/performance.md): bf16 autocast but for the U-Net, AdamW's fused kernel, and one
@@ -104,7 +105,7 @@ SUITES: dict[str, Suite] = {
     "cpu8": Suite(
         name="cpu8",
         tasks=CPU8_TASKS,
-        methods=PAPER_COMPARISON,
+        methods=TABLE1_METHODS,
         seeds=(0, 1, 2),
         # 2000 steps, not 1000: at 1000 FlowPolicy was still under-trained (docs/learning-curve.md)
         train=_cpu_protocol(2000, eval_every=1000, fast=False),
@@ -133,7 +134,7 @@ SUITES: dict[str, Suite] = {
     "adroit3": Suite(
         name="adroit3",
         tasks=ADROIT_TASKS,
-        methods=PAPER_COMPARISON,
+        methods=TABLE1_METHODS,
         seeds=(0, 1, 2),
         train=_cpu_protocol(2000, eval_every=1000),
         description="The paper's Adroit table at CPU scale: cpu8's protocol (10 demonstrations from the planner "
@@ -263,23 +264,36 @@ def cell_data(suite: Suite, cell: Cell) -> tuple[int, int]:
     return values["episodes"], values["n_points"]
 
 
-def dataset_for(suite: Suite, task: str, data_dir: Path, episodes: int | None = None, n_points: int | None = None
-                ) -> Path:
+IMAGE_SIZE = (84, 84)  # the RGB frames of the datasets for the heads that read images (Diffusion Policy's size)
+
+
+def dataset_for(suite: Suite, task: str, data_dir: Path, episodes: int | None = None, n_points: int | None = None,
+                images: bool = False) -> Path:
     """The task's demonstrations (the suite's number and cloud size unless given), collected on first use
-    (seeds 0, 1, ...; deterministic, so a smaller set is the start of a larger one)."""
+    (seeds 0, 1, ...; deterministic, so a smaller set is the start of a larger one). With ``images``, a copy
+    collected from the same seeds that also stores the camera's RGB frames at ``IMAGE_SIZE``: its clouds,
+    states and actions are those of the set without them (``Demonstrations.fingerprint``)."""
     from bridgepolicy.data.collect import CollectConfig, collect
     from bridgepolicy.envs import registry
 
     episodes, n_points = episodes or suite.episodes, n_points or suite.n_points
-    path = data_dir / f"{task}_{episodes}ep_{n_points}pts.zarr"
+    suffix = f"_img{IMAGE_SIZE[0]}" if images else ""
+    path = data_dir / f"{task}_{episodes}ep_{n_points}pts{suffix}.zarr"
     if not path.exists():
-        env = registry.env_config(task, n_points=n_points)
-        collect(CollectConfig(episodes=episodes, env=env), out=path, progress=False)
+        env = registry.env_config(task, n_points=n_points, **({"rgb_size": IMAGE_SIZE} if images else {}))
+        collect(CollectConfig(episodes=episodes, env=env, save_image=images), out=path, progress=False)
     return path
 
 
+def reads_images(cell: Cell) -> bool:
+    from bridgepolicy.keys import IMAGE
+    from bridgepolicy.policies import POLICIES
+
+    return IMAGE in POLICIES[METHODS[cell.method]["head"]].observation_keys
+
+
 def cell_dataset(suite: Suite, cell: Cell, data_dir: Path) -> Path:
-    return dataset_for(suite, cell.task, data_dir, *cell_data(suite, cell))
+    return dataset_for(suite, cell.task, data_dir, *cell_data(suite, cell), images=reads_images(cell))
 
 
 def result_path(results_dir: Path, cell: Cell) -> Path:
@@ -333,6 +347,9 @@ def _cell_record(suite: Suite, cell: Cell, config: "TrainConfig", data: Path) ->
     from bridgepolicy.data.dataset import load_dataset
 
     episodes, n_points = cell_data(suite, cell)
+    demos = load_dataset(data)
+    # the clouds', states' and actions' fingerprint: the same for a set collected with images as without
+    base = sorted(k for k in demos.data if k not in ("img", "depth"))
     return {
         "suite": suite.results_folder,
         "cell": cell.id,
@@ -342,8 +359,8 @@ def _cell_record(suite: Suite, cell: Cell, config: "TrainConfig", data: Path) ->
         "sweep": dict(cell.sweep),
         **({"label": cell.label} if cell.label else {}),
         "config": dataclasses.asdict(config),
-        "dataset": {"path": str(data), "episodes": episodes, "n_points": n_points,
-                    "sha256": load_dataset(data).fingerprint()},
+        "dataset": {"path": str(data), "episodes": episodes, "n_points": n_points, "sha256": demos.fingerprint(base),
+                    **({"images_sha256": demos.fingerprint(["img"])} if "img" in demos.data else {})},
     }
 
 
@@ -480,8 +497,9 @@ def run_suite(
     if jobs == 1:
         return [rec for phase in phases
                 for rec in _run_cells(suite, phase, len(numbered), results_dir, data_dir, work_dir, deadline, minutes)]
-    for task, episodes, n_points in dict.fromkeys((c.task, *cell_data(suite, c)) for c in trains + evals):
-        dataset_for(suite, task, data_dir, episodes, n_points)  # collected here, not by two workers at once
+    for task, episodes, n_points, images in dict.fromkeys((c.task, *cell_data(suite, c), reads_images(c))
+                                                          for c in trains + evals):
+        dataset_for(suite, task, data_dir, episodes, n_points, images)  # here, not by two workers at once
     most = max(threads)
     busy = f" ({jobs} x {most} threads on {os.cpu_count()} cores: more threads than cores)" \
         if most and jobs * most > (os.cpu_count() or 1) else ""

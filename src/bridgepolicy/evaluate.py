@@ -6,6 +6,7 @@ starts from seed ``seed + k``, so a result names exactly the start states it was
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -16,7 +17,7 @@ import numpy as np
 import torch
 
 from bridgepolicy.envs import registry
-from bridgepolicy.keys import POINT_CLOUD, STATE
+from bridgepolicy.keys import IMAGE, POINT_CLOUD, STATE
 from bridgepolicy.policies import Policy
 
 
@@ -80,6 +81,9 @@ def evaluate(
     from tqdm import tqdm
 
     check_compatible(policy, env_config)
+    if IMAGE in policy.observation_keys:  # rendered only for the heads that read images, at the policy's size
+        env_config = dataclasses.replace(env_config, render_image=True,
+                                         rgb_size=tuple(policy.config.image_encoder.image_size))
     policy.eval()
     n_envs = max(1, min(n_envs, episodes))
     until_end = registry.success_rule(env_config) == "final"
@@ -106,6 +110,8 @@ def evaluate(
                     STATE: torch.from_numpy(np.stack([o["agent_pos"] for o in obs])),
                     POINT_CLOUD: torch.from_numpy(np.stack([o["point_cloud"] for o in obs])),
                 }
+                if IMAGE in policy.observation_keys:
+                    batch[IMAGE] = torch.from_numpy(np.stack([o["image"] for o in obs]))
                 actions = policy.select_action(batch, generator=gen).cpu().numpy()
                 # The next frame is rendered only if the policy will read it: with more actions queued than it
                 # keeps frames, it leaves the history before the next chunk is predicted, so the last frame

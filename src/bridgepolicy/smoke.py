@@ -16,7 +16,7 @@ import torch
 
 from bridgepolicy.data.dataset import InMemoryWindows
 from bridgepolicy.data.synthetic import TwoModeProblem
-from bridgepolicy.keys import STATE
+from bridgepolicy.keys import IMAGE, STATE
 from bridgepolicy.policies import POLICIES, Policy, load_policy
 from bridgepolicy.train import EvalSettings, TrainConfig, train
 
@@ -34,7 +34,20 @@ def tiny_overrides(problem: TwoModeProblem, head: str) -> dict[str, Any]:
     )
     if "aligner" in {f.name for f in dataclasses.fields(POLICIES[head].config_class)}:  # the heads with the aligner
         o["aligner"] = dict(point_hidden=[32])
+    if reads_images(head):  # a two-stage ResNet 16/32 wide on the problem's images, cropped by 2 pixels
+        S = problem.image_size
+        o["image_encoder"] = dict(image_size=[S, S], crop_size=[S - 2, S - 2], widths=[16, 32], blocks=[1, 1],
+                                  state_out=32)
     return o
+
+
+def reads_images(head: str) -> bool:
+    return IMAGE in POLICIES[head].observation_keys
+
+
+def problem_for(head: str) -> TwoModeProblem:
+    """The two-mode problem, with 16 x 16 images of its state for a head that reads images."""
+    return TwoModeProblem(image_size=16 if reads_images(head) else 0)
 
 
 def two_mode_config(head: str, problem: TwoModeProblem, steps: int, seed: int, out: str | Path,
@@ -59,7 +72,7 @@ def train_two_modes(
 ) -> tuple[Policy, list[dict[str, float]]]:
     """Train ``head`` on fresh samples of the two-mode problem (up to 65,536, then they repeat) with
     ``bridgepolicy.train.train``; returns the EMA policy and the per-step metrics."""
-    problem = problem or TwoModeProblem()
+    problem = problem or problem_for(head)
     n = min(steps * batch_size, 65_536)
     windows = InMemoryWindows(problem.batch(n, torch.Generator().manual_seed(seed)), attrs={"source": "two-mode"})
     with tempfile.TemporaryDirectory() as tmp:
@@ -72,7 +85,7 @@ def mode_coverage(
     policy: Policy, problem: TwoModeProblem | None = None, n_obs: int = 64, per_obs: int = 16, seed: int = 1
 ) -> dict[str, float]:
     """Sample per_obs chunks for each of n_obs held-out observations and measure the modes they hit."""
-    problem = problem or TwoModeProblem()
+    problem = problem or problem_for(policy.name)
     obs = problem.observations(n_obs, torch.Generator().manual_seed(seed))
     obs = {k: v.repeat_interleave(per_obs, 0) for k, v in obs.items()}
     chunks = policy.predict_action_chunk(obs, torch.Generator().manual_seed(seed + 1))
@@ -81,7 +94,7 @@ def mode_coverage(
 
 def run_smoke(head: str = "bridge", steps: int = 300, out: str | Path = "outputs/smoke", seed: int = 0) -> dict:
     torch.set_num_threads(min(torch.get_num_threads(), 2))
-    problem = TwoModeProblem()
+    problem = problem_for(head)
     t0 = time.perf_counter()
     out = Path(out) / head
     policy, history = train_two_modes(head, steps, seed, problem=problem, out=out)

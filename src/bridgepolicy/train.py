@@ -34,7 +34,8 @@ from bridgepolicy.configs import Range, from_dict, read_json, to_dict, validate
 from bridgepolicy.data.dataset import (
     Demonstrations, WindowDataset, WindowSource, data_shapes, load_dataset, split_episodes,
 )
-from bridgepolicy.policies import Policy, make_policy
+from bridgepolicy.keys import IMAGE
+from bridgepolicy.policies import POLICIES, Policy, make_policy
 from bridgepolicy.policies.base import load_policy
 
 
@@ -272,12 +273,17 @@ def build_policy(config: TrainConfig, shapes: dict[str, int]) -> Policy:
     """The head's policy with the data's shapes; a shape the config fixes must match the data (the cloud
     may hold more points than the policy's n_points, never fewer without saying so)."""
     overrides = dict(config.policy)
+    shapes = dict(shapes)
+    image_size = shapes.pop("image_size", None)
     for key, value in shapes.items():
         if key in overrides and key != "n_points" and overrides[key] != value:
             raise ValueError(f"config sets {key}={overrides[key]} but the data ({config.dataset or 'in memory'}) "
                              f"has {key}={value}")
     overrides.setdefault("n_points", shapes["n_points"])
     overrides.update({k: v for k, v in shapes.items() if k != "n_points"})
+    if image_size is not None and IMAGE in getattr(POLICIES.get(config.head), "observation_keys", ()):
+        # the image encoder takes the data's image size (its crop must fit inside it)
+        overrides["image_encoder"] = {"image_size": list(image_size), **overrides.get("image_encoder", {})}
     return make_policy(config.head, **overrides)
 
 
@@ -293,8 +299,9 @@ def _windows(config: TrainConfig, data: Demonstrations | WindowSource, policy: P
             raise ValueError(f"the in-memory windows have {have}, the {config.head} policy reads {windows}")
         return data, None
     train_eps, val_eps = split_episodes(data.n_episodes, config.val_ratio, config.seed)
-    val = WindowDataset(data, episodes=val_eps, **policy.config.windows) if len(val_eps) else None
-    return WindowDataset(data, episodes=train_eps, **policy.config.windows), val
+    keys = policy.observation_keys
+    val = WindowDataset(data, episodes=val_eps, keys=keys, **policy.config.windows) if len(val_eps) else None
+    return WindowDataset(data, episodes=train_eps, keys=keys, **policy.config.windows), val
 
 
 def train(config: TrainConfig, resume: bool = False, data: Demonstrations | WindowSource | None = None,

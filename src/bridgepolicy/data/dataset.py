@@ -26,7 +26,7 @@ from typing import Any, Iterable, Protocol
 import numpy as np
 import torch
 
-from bridgepolicy.keys import ACTION, POINT_CLOUD, STATE
+from bridgepolicy.keys import ACTION, IMAGE, POINT_CLOUD, STATE
 
 REQUIRED = ("point_cloud", "state", "action")
 OPTIONAL = ("img", "depth")
@@ -137,6 +137,8 @@ class Demonstrations:
     data: dict[str, np.ndarray]
     episode_ends: np.ndarray
     attrs: dict[str, Any]
+    path: str | None = None
+    """Where it was read from (``load_dataset``), for the errors that name it."""
 
     @property
     def n_episodes(self) -> int:
@@ -154,12 +156,14 @@ class Demonstrations:
         s = self.episode_slice(i)
         return {k: v[s] for k, v in self.data.items()}
 
-    def fingerprint(self) -> str:
+    def fingerprint(self, keys: Iterable[str] | None = None) -> str:
         """The first 16 hex digits of a SHA-256 over the arrays (names, dtypes, shapes and bytes) and
         the episode ends: equal exactly when two datasets hold the same demonstrations, whatever the
-        store's chunking or attributes."""
+        store's chunking or attributes. ``keys`` limits it to those arrays (``state``, ``action``,
+        ``point_cloud``: the same value for a dataset collected with images as for one without)."""
         h = hashlib.sha256()
-        for name, array in sorted({**self.data, "episode_ends": self.episode_ends}.items()):
+        arrays = self.data if keys is None else {k: self.data[k] for k in keys}
+        for name, array in sorted({**arrays, "episode_ends": self.episode_ends}.items()):
             a = np.ascontiguousarray(array)
             h.update(f"{name}:{a.dtype.str}:{a.shape};".encode())
             h.update(a.tobytes())
@@ -202,7 +206,7 @@ def load_dataset(path: str | os.PathLike, keys: Iterable[str] | None = None) -> 
     ends = _episode_ends(path, arrays.pop("meta/episode_ends"))
     data = {name.removeprefix("data/"): a for name, a in arrays.items()}
     _check_consistent(path, data, ends)
-    return Demonstrations(data, ends, dict(root.attrs))
+    return Demonstrations(data, ends, dict(root.attrs), str(path))
 
 
 def check_complete(path: Path, name: str, array, strict: bool = True) -> None:
@@ -290,7 +294,9 @@ class WindowDataset(torch.utils.data.Dataset):
 
     As in DP3's sampler, windows may start up to ``n_obs_steps - 1`` steps before an episode and end up
     to ``n_action_steps - 1`` steps after it; the missing frames repeat the episode's first or last frame.
-    Items: ``observation.state`` (To, Ds), ``observation.point_cloud`` (To, N, C), ``action`` (H, Da).
+    Items: ``observation.state`` (To, Ds), ``observation.point_cloud`` (To, N, C), ``action`` (H, Da); with
+    ``keys`` naming ``observation.image``, the stored RGB frames (To, H, W, 3) uint8 as well (or instead of
+    the cloud, when ``keys`` leaves it out).
     """
 
     def __init__(
@@ -300,7 +306,14 @@ class WindowDataset(torch.utils.data.Dataset):
         n_obs_steps: int = 2,
         n_action_steps: int = 4,
         episodes: Iterable[int] | None = None,
+        keys: Iterable[str] = (STATE, POINT_CLOUD),
     ):
+        self.keys = tuple(keys)
+        if IMAGE in self.keys and "img" not in demos.data:
+            raise DatasetError(f"{demos.path or 'the dataset'} holds no RGB images (data/img), which a policy that reads "
+                               "images needs: "
+                               "collect the demonstrations again with `bridgepolicy collect --save-image` (the same "
+                               "--seed gives the same episodes, with their images)")
         self.demos = demos
         self.horizon, self.n_obs_steps = horizon, n_obs_steps
         pad_before, pad_after = n_obs_steps - 1, n_action_steps - 1
@@ -325,21 +338,21 @@ class WindowDataset(torch.utils.data.Dataset):
         f = self.frames[np.asarray(indices)]
         obs = f[:, : self.n_obs_steps]
         d = self.demos.data
-        return {
-            STATE: torch.from_numpy(d["state"][obs].astype(np.float32, copy=False)),
-            POINT_CLOUD: torch.from_numpy(d["point_cloud"][obs].astype(np.float32, copy=False)),
-            ACTION: torch.from_numpy(d["action"][f].astype(np.float32, copy=False)),
-        }
+        out = {STATE: torch.from_numpy(d["state"][obs].astype(np.float32, copy=False))}
+        if POINT_CLOUD in self.keys:
+            out[POINT_CLOUD] = torch.from_numpy(d["point_cloud"][obs].astype(np.float32, copy=False))
+        if IMAGE in self.keys:
+            out[IMAGE] = torch.from_numpy(d["img"][obs])  # uint8: the policy scales it
+        out[ACTION] = torch.from_numpy(d["action"][f].astype(np.float32, copy=False))
+        return out
 
     def normalizer_stats(self) -> dict[str, np.ndarray]:
         """Per-channel samples for ``Policy.fit_normalizer``, from this split's episodes only."""
         rows = np.concatenate([np.arange(*self.demos.episode_slice(int(e)).indices(self.demos.n_steps)) for e in self.episodes])
-        pc = self.demos.data["point_cloud"][rows]
-        return {
-            ACTION: self.demos.data["action"][rows],
-            STATE: self.demos.data["state"][rows],
-            POINT_CLOUD: cloud_stats(pc),
-        }
+        stats = {ACTION: self.demos.data["action"][rows], STATE: self.demos.data["state"][rows]}
+        if POINT_CLOUD in self.keys:
+            stats[POINT_CLOUD] = cloud_stats(self.demos.data["point_cloud"][rows])
+        return stats
 
 
 def cloud_stats(points: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
@@ -365,7 +378,8 @@ class WindowSource(Protocol):
 
 class InMemoryWindows:
     """Windows already cut, held as tensors with a leading window axis: ``observation.state`` (W, To, Ds),
-    ``observation.point_cloud`` (W, To, N, C), ``action`` (W, H, Da). For synthetic problems and data made
+    ``observation.point_cloud`` (W, To, N, C), ``action`` (W, H, Da), and optionally ``observation.image``
+    (W, To, H, W, 3). For synthetic problems and data made
     in a script; ``train(config, data=InMemoryWindows(...))`` trains on them."""
 
     def __init__(self, windows: dict[str, torch.Tensor], attrs: dict[str, Any] | None = None):
@@ -375,7 +389,8 @@ class InMemoryWindows:
         lengths = {k: len(windows[k]) for k in (STATE, POINT_CLOUD, ACTION)}
         if len(set(lengths.values())) != 1:
             raise ValueError(f"the in-memory windows differ in number: {lengths}")
-        self.windows = {k: torch.as_tensor(windows[k], dtype=torch.float32) for k in (STATE, POINT_CLOUD, ACTION)}
+        self.windows = {k: torch.as_tensor(windows[k], dtype=torch.float32) for k in (STATE, POINT_CLOUD, IMAGE, ACTION)
+                        if k in windows}
         self.attrs = dict(attrs or {})
         self.n_obs_steps = self.windows[STATE].shape[1]
         self.horizon = self.windows[ACTION].shape[1]
@@ -393,11 +408,18 @@ class InMemoryWindows:
                 POINT_CLOUD: cloud_stats(w[POINT_CLOUD])}
 
 
-def data_shapes(data: Demonstrations | WindowSource) -> dict[str, int]:
-    """state_dim, action_dim and n_points of a dataset or of a window source (from its first window)."""
+def data_shapes(data: Demonstrations | WindowSource) -> dict[str, Any]:
+    """state_dim, action_dim and n_points of a dataset or of a window source (from its first window), and
+    image_size (H, W) where it holds images."""
     if isinstance(data, Demonstrations):
         d = data.data
-        return dict(state_dim=d["state"].shape[1], action_dim=d["action"].shape[1], n_points=d["point_cloud"].shape[1])
+        shapes = dict(state_dim=d["state"].shape[1], action_dim=d["action"].shape[1], n_points=d["point_cloud"].shape[1])
+        if "img" in d:
+            shapes["image_size"] = tuple(d["img"].shape[1:3])
+        return shapes
     first = data.batch(np.array([0]))
-    return dict(state_dim=first[STATE].shape[-1], action_dim=first[ACTION].shape[-1],
-                n_points=first[POINT_CLOUD].shape[2])
+    shapes = dict(state_dim=first[STATE].shape[-1], action_dim=first[ACTION].shape[-1],
+                  n_points=first[POINT_CLOUD].shape[2])
+    if IMAGE in first:
+        shapes["image_size"] = tuple(first[IMAGE].shape[2:4])
+    return shapes

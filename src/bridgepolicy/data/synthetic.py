@@ -1,6 +1,7 @@
 """A synthetic two-mode imitation problem, for smoke runs and learning tests.
 
-Each observation (a state s in [-1, 1]^Ds and a small point cloud around (s_0, s_1, 0)) admits two
+Each observation (a state s in [-1, 1]^Ds, a small point cloud around (s_0, s_1, 0) and, with
+``image_size``, an RGB image of a bright spot at (s_0, s_1)) admits two
 equally likely action chunks, base(s) + d and base(s) - d, with d a fixed (H, Da) chunk. A policy that
 models the action distribution must produce both; one that regresses the mean produces base(s), which
 is neither.
@@ -13,7 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
-from bridgepolicy.keys import ACTION, POINT_CLOUD, STATE
+from bridgepolicy.keys import ACTION, IMAGE, POINT_CLOUD, STATE
 
 
 @dataclass(frozen=True)
@@ -24,6 +25,7 @@ class TwoModeProblem:
     n_obs_steps: int = 2
     n_points: int = 32
     offset: float = 0.6  # amplitude of the mode offset d
+    image_size: int = 0  # > 0: observations also hold (image_size x image_size) RGB images, for image heads
 
     def mode_offset(self) -> torch.Tensor:
         """d: (H, Da). Modes are base +- d."""
@@ -47,7 +49,20 @@ class TwoModeProblem:
         centre = torch.zeros(n, To, 1, 3)
         centre[..., : min(Ds, 3)] = state[..., None, : min(Ds, 3)]
         pc = centre + 0.05 * torch.randn(n, To, N, 3, generator=generator)
-        return {STATE: state, POINT_CLOUD: pc}
+        obs = {STATE: state, POINT_CLOUD: pc}
+        if self.image_size:
+            obs[IMAGE] = self._spot_images(state)
+        return obs
+
+    def _spot_images(self, state: torch.Tensor) -> torch.Tensor:
+        """(n, To, S, S, 3) values in [0, 255]: a Gaussian spot (sigma S/10) at pixel ((s_0 + 1) / 2, (s_1 + 1) / 2)
+        of the image, in every channel."""
+        S = self.image_size
+        grid = torch.linspace(-1, 1, S)
+        xy = state[..., :2] if state.shape[-1] >= 2 else torch.cat([state[..., :1], torch.zeros_like(state[..., :1])], -1)
+        d2 = (grid[None, None, None, :] - xy[..., 0, None, None]) ** 2 + (grid[None, None, :, None] - xy[..., 1, None, None]) ** 2
+        spot = torch.exp(-d2 / (2 * 0.2**2))
+        return (255 * spot).round()[..., None].expand(*spot.shape, 3).contiguous()
 
     def batch(self, n: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         obs = self.observations(n, generator)

@@ -89,6 +89,7 @@ class AdroitConfig:
     fps: str = "bucket"
     few_points: str = "resample"
     render_image: bool = False
+    rgb_size: tuple[int, int] | None = None  # (H, W) of the `image` (render_image), resized from the render; None: as rendered
     render_depth: bool = False
     hide_sites: bool = True
     action_repeat: int = 2  # simulator steps per action (DP3's)

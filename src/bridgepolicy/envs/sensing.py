@@ -5,7 +5,7 @@ farthest-point sampled).
 A simulator's environment class mixes ``CameraCloud`` in, keeps the simulator it wraps as ``self.env`` (with
 MuJoCo's ``data`` and a ``close()``), opens its renderer with ``_open_camera`` and gives ``agent_pos``; its
 config carries the fields read here
-(camera, image_size, crop_low, crop_high, n_points, use_color, fps, few_points, render_image,
+(camera, image_size, crop_low, crop_high, n_points, use_color, fps, few_points, render_image, rgb_size,
 render_depth, hide_sites).
 """
 
@@ -37,6 +37,8 @@ def check_cloud_config(cfg) -> None:
         raise ValueError(f"few_points must be 'resample' or 'error', got {cfg.few_points!r}")
     if cfg.n_points < 1 or min(cfg.image_size) < 1 or cfg.max_episode_steps < 1:
         raise ValueError("n_points, image_size and max_episode_steps must be positive")
+    if cfg.rgb_size is not None and (len(cfg.rgb_size) != 2 or min(cfg.rgb_size) < 1):
+        raise ValueError(f"rgb_size must be (H, W) of positive sizes or None, got {cfg.rgb_size!r}")
     pcl.crop(np.zeros((0, 3)), cfg.crop_low, cfg.crop_high)  # validates the box
 
 
@@ -45,12 +47,13 @@ def cloud_spaces(cfg, state_dim: int) -> dict:
 
     H, W = cfg.image_size
     C = 6 if cfg.use_color else 3
+    rgb_h, rgb_w = cfg.rgb_size or cfg.image_size
     spaces = {
         "point_cloud": gym.spaces.Box(-np.inf, np.inf, (cfg.n_points, C), np.float32),
         "agent_pos": gym.spaces.Box(-np.inf, np.inf, (state_dim,), np.float32),
     }
     if cfg.render_image:
-        spaces["image"] = gym.spaces.Box(0, 255, (H, W, 3), np.uint8)
+        spaces["image"] = gym.spaces.Box(0, 255, (rgb_h, rgb_w, 3), np.uint8)
     if cfg.render_depth:
         spaces["depth"] = gym.spaces.Box(0, np.inf, (H, W), np.float32)
     return spaces
@@ -143,7 +146,17 @@ class CameraCloud:
         idx = pcl.farthest_point_sample(points, cfg.n_points, cfg.fps, cfg.few_points)
         obs = {"point_cloud": points[idx].astype(np.float32), "agent_pos": self.agent_pos()}
         if cfg.render_image:
-            obs["image"] = image
+            obs["image"] = resize_rgb(image, cfg.rgb_size) if cfg.rgb_size else image
         if cfg.render_depth:
             obs["depth"] = depth.astype(np.float32)
         return obs
+
+
+def resize_rgb(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H, W, 3) uint8 -> (size[0], size[1], 3) uint8 by area averaging (Pillow's box filter): what a camera of
+    that resolution would see, without aliasing."""
+    from PIL import Image
+
+    if image.shape[:2] == tuple(size):
+        return image
+    return np.asarray(Image.fromarray(image).resize((size[1], size[0]), Image.Resampling.BOX))

@@ -30,8 +30,9 @@ class ImageEncoderConfig:
 
     image_size: tuple[int, int] = (84, 84)
     """(H, W) of the images the policy takes (the dataset's and the camera's)."""
-    crop_size: tuple[int, int] = (76, 76)
-    """(H, W) of the crop the ResNet sees: random in training, centred in evaluation (DP: 76 of 84)."""
+    crop_size: tuple[int, int] | None = None
+    """(H, W) of the crop the ResNet sees: random in training, centred in evaluation. None: 76/84 of
+    image_size, rounded (DP: 76 of 84)."""
     widths: tuple[int, ...] = (64, 128, 256, 512)
     """The channels of the ResNet's stages (ResNet-18: 64, 128, 256, 512); the last is the feature size."""
     blocks: tuple[int, ...] = (2, 2, 2, 2)
@@ -43,6 +44,8 @@ class ImageEncoderConfig:
 
     def __post_init__(self) -> None:
         validate(self)
+        if self.crop_size is None:
+            self.crop_size = tuple(round(n * 76 / 84) for n in self.image_size)
         if len(self.widths) != len(self.blocks) or not self.widths or min(*self.widths, *self.blocks) < 1:
             raise ValueError(f"widths and blocks must be positive and of one length (a stage each), got "
                              f"{self.widths} and {self.blocks}")
