@@ -305,3 +305,29 @@ def test_a_frame_past_the_hard_cap_closes_only_its_own_connection(server):
             client.send_raw(b"\x00" * (4 * server.config.max_message_bytes + 2**20 + 1))
         assert info.value.rcvd.code == 1009  # message too big
         assert bystander.infer(_obs(seed=6), seed=0)["action"].shape == (8, 4)
+
+
+def test_an_image_policy_is_served_images_and_gives_the_actions_it_gives_in_process(tmp_path):
+    policy = small_policy("dp").eval()
+    policy.save_pretrained(tmp_path / "dp")
+    rng = np.random.default_rng(3)
+    state = rng.standard_normal(9).astype(np.float32)
+    image = rng.integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    srv = PolicyServer(load_policy(tmp_path / "dp"), ServerConfig(port=0, warmup=1))
+    with srv, PolicyClient(_url(srv)) as client:
+        assert client.metadata["observation_keys"] == ["observation.state", "observation.image"]
+        assert client.metadata["image_size"] == [16, 16]
+        with pytest.raises(ValueError, match="reads 'observation.image': pass it to act"):
+            client.act(state)
+        with pytest.raises(ValueError, match=r"the image must have shape \(16, 16, 3\), got \(8, 8, 3\)"):
+            client.act(state, image=image[:8, :8])
+        served = client.act(state, image=image, seed=0)
+        reply = client.send_raw(pack({"observation.state": np.stack([state] * 2),
+                                      "observation.point_cloud": np.zeros((2, 64, 3), np.float32)}))
+        assert reply["error"] == ("missing key(s) ['observation.image']; this dp policy reads "
+                                  "['observation.state', 'observation.image']")
+    obs = {"observation.state": torch.from_numpy(np.stack([state] * 2)[None]),
+           "observation.image": torch.from_numpy(np.stack([image] * 2)[None])}
+    chunk = policy.predict_action_chunk(obs, torch.Generator().manual_seed(0))[0].numpy()
+    chunk = np.clip(chunk, policy.normalizer.action_min.numpy(), policy.normalizer.action_max.numpy())
+    np.testing.assert_allclose(served, chunk[1], atol=1e-6)

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from bridgepolicy.control import ActionChunker, Frame
-from bridgepolicy.keys import ACTION, POINT_CLOUD, STATE
+from bridgepolicy.keys import ACTION, IMAGE, POINT_CLOUD, STATE
 from bridgepolicy.serving.protocol import pack, unpack
 
 
@@ -32,10 +32,11 @@ class PolicyClient:
         self._chunker = ActionChunker(m["n_obs_steps"], m["n_action_steps"], check=self._check_frame)
 
     def infer(self, obs: dict[str, np.ndarray], seed: int | None = None, clip: bool = True) -> dict[str, Any]:
-        """obs: ``observation.state`` (To, Ds) and ``observation.point_cloud`` (To, N, C), optionally batched.
-        Returns the reply (``action``, ``clipped``, ``timing``, ...); raises ServerError on an error reply."""
-        request: dict[str, Any] = {STATE: np.asarray(obs[STATE]), POINT_CLOUD: np.asarray(obs[POINT_CLOUD]),
-                                   "id": self._next_id}
+        """obs: ``observation.state`` (To, Ds) and ``observation.point_cloud`` (To, N, C) (or, for a policy
+        that reads images, ``observation.image`` (To, H, W, 3)), optionally batched. Returns the reply
+        (``action``, ``clipped``, ``timing``, ...); raises ServerError on an error reply."""
+        request: dict[str, Any] = {k: np.asarray(obs[k]) for k in self.observation_keys if k in obs}
+        request["id"] = self._next_id
         if seed is not None:
             request["seed"] = seed
         if not clip:
@@ -54,25 +55,44 @@ class PolicyClient:
     def stats(self) -> dict[str, Any]:
         return self.send_raw(pack({"command": "stats"}))["stats"]
 
-    def act(self, state: np.ndarray, point_cloud: np.ndarray, seed: int | None = None) -> np.ndarray:
-        """One control step: state (Ds,), point_cloud (N, C) -> the next action (Da,). A new chunk is
-        requested when the queue of n_action_steps actions runs out."""
-        frame = {STATE: np.asarray(state)[None], POINT_CLOUD: np.asarray(point_cloud)[None]}
+    @property
+    def observation_keys(self) -> tuple[str, ...]:
+        """What the served policy reads (servers before this key existed served clouds only)."""
+        return tuple(self.metadata.get("observation_keys", (STATE, POINT_CLOUD)))
+
+    def act(self, state: np.ndarray, point_cloud: np.ndarray | None = None, seed: int | None = None,
+            image: np.ndarray | None = None) -> np.ndarray:
+        """One control step: state (Ds,) and point_cloud (N, C), or image (H, W, 3) for a policy that reads
+        images -> the next action (Da,). A new chunk is requested when the queue of n_action_steps actions
+        runs out."""
+        frame = {STATE: np.asarray(state)[None]}
+        for key, x in ((POINT_CLOUD, point_cloud), (IMAGE, image)):
+            if key in self.observation_keys:
+                if x is None:
+                    raise ValueError(f"the served {self.metadata['policy']} policy reads {key!r}: pass it to act()")
+                frame[key] = np.asarray(x)[None]
         return self._chunker.step(frame, lambda stacked: self.infer(stacked, seed=seed)[ACTION])[0]
 
     def _check_frame(self, frame: Frame) -> Frame:
         """The server's shape and value checks, made before a frame joins the history."""
         m = self.metadata
-        state, cloud = (np.asarray(frame[k], dtype=np.float32) for k in (STATE, POINT_CLOUD))
+        checked = {k: np.asarray(frame[k], dtype=np.float32) for k in self.observation_keys}
+        state = checked[STATE]
         if state.shape[1:] != (m["state_dim"],):
             raise ValueError(f"the state must have shape (state_dim={m['state_dim']},), got {state.shape[1:]}")
-        if cloud.ndim != 3 or not 1 <= cloud.shape[1] <= m["n_points"] or cloud.shape[2] < m["point_channels"]:
+        cloud = checked.get(POINT_CLOUD)
+        if cloud is not None and (cloud.ndim != 3 or not 1 <= cloud.shape[1] <= m["n_points"]
+                                  or cloud.shape[2] < m["point_channels"]):
             raise ValueError(f"the point cloud must have shape (N<={m['n_points']}, {m['point_channels']} or more), "
                              f"got {cloud.shape[1:]}")
-        for key, x in ((STATE, state), (POINT_CLOUD, cloud)):
+        image = checked.get(IMAGE)
+        if image is not None and image.shape[1:] != (*m["image_size"], 3):
+            raise ValueError(f"the image must have shape ({m['image_size'][0]}, {m['image_size'][1]}, 3), "
+                             f"got {image.shape[1:]}")
+        for key, x in checked.items():
             if not np.isfinite(x).all():
                 raise ValueError(f"{key!r} contains {int((~np.isfinite(x)).sum())} NaN or inf values")
-        return {STATE: state, POINT_CLOUD: cloud}
+        return checked
 
     def reset(self) -> None:
         """Forget the observation history and queued actions (call at the start of each episode)."""

@@ -5,8 +5,9 @@ Numpy arrays are packed as openpi's policy server packs them, a map {"__ndarray_
 
 * on connect the server sends its metadata (``metadata``): the policy's shapes, the action range seen in
   training, the message size limit;
-* a request is a map with ``observation.state`` (To, Ds) and ``observation.point_cloud`` (To, N, C),
-  or both with a leading batch axis, float32 or float64; optionally ``seed`` (int, makes the sample
+* a request is a map with ``observation.state`` (To, Ds) and ``observation.point_cloud`` (To, N, C)
+  (for a policy that reads images, ``observation.image`` (To, H, W, 3) instead of the cloud: the metadata's
+  ``observation_keys``), or each with a leading batch axis, float32 or float64 (images also uint8); optionally ``seed`` (int, makes the sample
   reproducible), ``id`` (echoed back) and ``clip`` (false turns clipping off);
 * the reply holds ``action`` (H, Da) (or (B, H, Da)) float32, clipped to the training range,
   ``clipped`` (how many values were clipped), ``timing`` (the server's own milliseconds) and ``id``;
@@ -25,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from bridgepolicy.keys import ACTION, OBSERVATION_KEYS, STATE
+from bridgepolicy.keys import ACTION, IMAGE, OBSERVATION_KEYS, STATE
 from bridgepolicy.policies.base import Policy
 
 OPTIONAL_KEYS = ("seed", "id", "clip")
@@ -97,6 +98,8 @@ def metadata(policy: Policy, max_message_bytes: int, max_batch: int) -> dict[str
         "n_obs_steps": c.n_obs_steps, "n_action_steps": c.n_action_steps, "n_points": c.n_points,
         "point_channels": c.point_channels, "action_low": low, "action_high": high,
         "max_message_bytes": max_message_bytes, "max_batch": max_batch,
+        "observation_keys": list(policy.observation_keys),
+        **({"image_size": list(c.image_encoder.image_size)} if IMAGE in policy.observation_keys else {}),
     }
 
 
@@ -137,17 +140,19 @@ def parse(message: bytes | str, policy: Policy, max_message_bytes: int, max_batc
     if unknown:
         raise ProtocolError(f"unknown keys {unknown}; a request holds {list(OBSERVATION_KEYS)} and optionally "
                             f"{list(OPTIONAL_KEYS)}")
-    missing = [k for k in OBSERVATION_KEYS if k not in request]
+    keys = policy.observation_keys
+    missing = [k for k in keys if k not in request]
     if missing:
-        raise ProtocolError(f"missing key(s) {missing}; a request holds {list(OBSERVATION_KEYS)}")
-    for key in OBSERVATION_KEYS:
+        raise ProtocolError(f"missing key(s) {missing}; this {policy.name} policy reads {list(keys)}")
+    for key in keys:
         x = request[key]
         if not isinstance(x, np.ndarray):
             raise ProtocolError(f"{key!r} must be a numpy array, got {type(x).__name__}")
-        if x.dtype not in FLOAT_DTYPES:
-            raise ProtocolError(f"{key!r} must be float32 or float64, got {x.dtype}")
+        allowed = FLOAT_DTYPES + ((np.uint8,) if key == IMAGE else ())
+        if x.dtype not in allowed:
+            raise ProtocolError(f"{key!r} must be {' or '.join(np.dtype(d).name for d in allowed)}, got {x.dtype}")
     batched = request[STATE].ndim == 3
-    obs = {k: (request[k] if batched else request[k][None]).astype(np.float32) for k in OBSERVATION_KEYS}
+    obs = {k: (request[k] if batched else request[k][None]).astype(np.float32) for k in keys}
     B = len(obs[STATE])
     if not 1 <= B <= max_batch:
         raise ProtocolError(f"batch size {B} is outside 1..{max_batch}")

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from bridgepolicy.configs import Range, validate
-from bridgepolicy.keys import POINT_CLOUD, STATE
+from bridgepolicy.keys import IMAGE, POINT_CLOUD, STATE
 from bridgepolicy.policies.base import Policy
 from bridgepolicy.serving.protocol import (
     STATS_COMMAND, ProtocolError, action_range, action_reply, error_reply, metadata, pack, parse,
@@ -182,9 +182,12 @@ class PolicyServer:
         n = self.config.warmup if n is None else n
         c, norm = self.policy.config, self.policy.normalizer
         mid = lambda name: ((getattr(norm, f"{name}_min") + getattr(norm, f"{name}_max")) / 2).cpu().numpy()  # noqa: E731
-        obs = {STATE: np.broadcast_to(mid("state"), (1, c.n_obs_steps, c.state_dim)).astype(np.float32),
-               POINT_CLOUD: np.broadcast_to(mid("point_cloud"), (1, c.n_obs_steps, c.n_points, c.point_channels)
-                                            ).astype(np.float32)}
+        obs = {STATE: np.broadcast_to(mid("state"), (1, c.n_obs_steps, c.state_dim)).astype(np.float32)}
+        if POINT_CLOUD in self.policy.observation_keys:
+            obs[POINT_CLOUD] = np.broadcast_to(mid("point_cloud"), (1, c.n_obs_steps, c.n_points, c.point_channels)
+                                               ).astype(np.float32)
+        if IMAGE in self.policy.observation_keys:  # a mid-grey image
+            obs[IMAGE] = np.full((1, c.n_obs_steps, *c.image_encoder.image_size, 3), 128, np.float32)
         times = []
         for _ in range(n):
             t0 = time.perf_counter()
