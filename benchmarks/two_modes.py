@@ -17,6 +17,7 @@ from bridgepolicy.smoke import mode_coverage, train_two_modes
 
 RUNS = [("bridge", 300, "nfe", (1, 2, 5, 10, 20)), ("diffusion", 300, "num_inference_steps", (1, 2, 5, 10)),
         ("flow", 300, "nfe", (1, 2, 4)), ("flow", 2000, "nfe", (1, 2, 4, 10)), ("regression", 300, None, (None,)),
+        ("dp", 100, "num_inference_steps", (2, 10)), ("dp", 300, "num_inference_steps", (10,)),
         ("vita", 300, "num_inference_steps", (1, 6, 12)), ("vita", 2000, "num_inference_steps", (6,))]
 
 

@@ -7,7 +7,9 @@ Modes are base(o) +- d with RMS |d| = 0.6; a sample is "near a mode" within RMS 
 """
 
 import pytest
+import torch
 
+from bridgepolicy.data.synthetic import TwoModeProblem
 from bridgepolicy.smoke import mode_coverage, train_two_modes
 
 
@@ -37,6 +39,30 @@ def test_generative_heads_produce_both_modes_in_equal_proportion(coverage, head)
     assert stats["frac_near_mode"] > 0.95
     assert stats["rms_to_nearest_mode"] < 0.08
     assert stats["rms_to_mean"] > 0.55  # far from the average of the modes
+
+
+def test_dp_produces_both_modes_from_images_of_the_state(coverage):
+    # DP reads 16 x 16 images of a spot at the state (and the state); measured after 100 steps: 54.0% + mode,
+    # 97.2% of samples near a mode, RMS 0.085 from it, 0.617 from the mean
+    stats = coverage("dp", 100)
+    assert 0.4 < stats["frac_plus"] < 0.65
+    assert stats["frac_near_mode"] > 0.9
+    assert stats["rms_to_nearest_mode"] < 0.12
+    assert stats["rms_to_mean"] > 0.55
+
+
+def test_vita_maps_each_observation_to_one_chunk_short_of_either_mode(trained):
+    """VITA's sampler is deterministic (Euler from z_obs): one chunk per observation, whatever the generator.
+    Measured after 300 steps (6 Euler steps): 0% of samples near a mode, RMS 0.534 from the nearest and 0.209
+    from the mean of the two (regression: 0.592 and 0.019)."""
+    policy = trained("vita")
+    stats = mode_coverage(policy)
+    assert stats["frac_near_mode"] == 0.0
+    assert 0.1 < stats["rms_to_mean"] < 0.35
+    assert stats["rms_to_nearest_mode"] > 0.4
+    obs = TwoModeProblem().observations(8, torch.Generator().manual_seed(3))
+    first = policy.predict_action_chunk(obs, torch.Generator().manual_seed(1))
+    assert torch.equal(first, policy.predict_action_chunk(obs, torch.Generator().manual_seed(2)))
 
 
 def test_regression_head_averages_the_modes(coverage):
