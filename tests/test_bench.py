@@ -16,14 +16,14 @@ from bridgepolicy.cli import main
 def test_cells_cover_the_suite_and_any_number_of_shards_holds_each_cell_exactly_once():
     suite = get_suite("cpu8")
     all_cells = cells(suite)
-    assert len(all_cells) == 8 * 4 * 3 and len({c.id for c in all_cells}) == 96
-    for n in (1, 2, 3, 5, 7, 96, 100):  # any number of shards, more shards than cells included
+    assert len(all_cells) == 8 * 6 * 3 and len({c.id for c in all_cells}) == 144  # 6 methods: DP and VITA too
+    for n in (1, 2, 3, 5, 7, 144, 150):  # any number of shards, more shards than cells included
         parts = [shard(all_cells, f"{i}/{n}") for i in range(n)]
         together = [c for p in parts for c in p]
-        assert len(together) == 96 and sorted(c.id for c in together) == sorted(c.id for c in all_cells)
+        assert len(together) == 144 and sorted(c.id for c in together) == sorted(c.id for c in all_cells)
         assert max(len(p) for p in parts) - min(len(p) for p in parts) <= 1  # as even as they can be
     swept = cells(suite, {"policy.lam": [0.1, 0.2]})
-    assert len(swept) == 192 and swept[0].id.endswith("__policy.lam=0.1")
+    assert len(swept) == 288 and swept[0].id.endswith("__policy.lam=0.1")
     with pytest.raises(ValueError, match="I/N"):
         shard(all_cells, "3/3")
 
