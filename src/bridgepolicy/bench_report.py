@@ -241,6 +241,10 @@ def _protocol(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
            "one): " + ", ".join(f"{t} `{fp}`" for t, fp in fingerprints.items()) + ";"] if fingerprints else []),
         f"- training: preset `{suite.preset}` with {json.dumps(suite.train)}; every method gets the same data, "
         "encoder, U-Net preset (Simple DP3 excepted), batch and steps;",
+        *(["- DP reads the RGB images of the same episodes (84 x 84, collected with them from the same seeds: "
+           "its datasets' clouds, states and actions have the fingerprints above) through its ResNet-18 in place "
+           "of the point-cloud encoder, and VITA has its own networks in place of the U-Net, scaled with the "
+           "preset ([heads.md](heads.md));"] if {"DP", "VITA"} & set(suite.methods) else []),
         f"- evaluation: {episodes}; **final** is the last checkpoint's success, "
         "**best** the mean of the best (up to 5) evaluations during training (the paper's best-5; optimistic);",
         *compute_cost(suite, records),
