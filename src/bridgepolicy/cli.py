@@ -101,7 +101,8 @@ def _collect_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-attempts", type=int, default=None, help="give up after this many tries (10 x episodes)")
     p.add_argument("--n-points", type=int, default=512)
     p.add_argument("--camera", help="the scene camera to render (default: the simulator's, corner2 or fixed)")
-    p.add_argument("--save-image", action="store_true", help="also store the RGB frames (data/img), which the dp head reads")
+    p.add_argument("--save-image", action="store_true",
+                   help="also store the RGB frames (data/img), which the dp head reads")
     p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"),
                    help="the stored RGB frames' size, resized from the render (Diffusion Policy's: 84 84; default: "
                         "the render's, 128 x 128 for MetaWorld)")

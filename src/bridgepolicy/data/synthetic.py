@@ -59,8 +59,9 @@ class TwoModeProblem:
         of the image, in every channel."""
         S = self.image_size
         grid = torch.linspace(-1, 1, S)
-        xy = state[..., :2] if state.shape[-1] >= 2 else torch.cat([state[..., :1], torch.zeros_like(state[..., :1])], -1)
-        d2 = (grid[None, None, None, :] - xy[..., 0, None, None]) ** 2 + (grid[None, None, :, None] - xy[..., 1, None, None]) ** 2
+        x = state[..., 0, None, None]  # (n, To, 1, 1)
+        y = state[..., 1, None, None] if state.shape[-1] >= 2 else torch.zeros_like(x)
+        d2 = (grid[None, None, None, :] - x) ** 2 + (grid[None, None, :, None] - y) ** 2
         spot = torch.exp(-d2 / (2 * 0.2**2))
         return (255 * spot).round()[..., None].expand(*spot.shape, 3).contiguous()
 

@@ -89,7 +89,8 @@ class AdroitConfig:
     fps: str = "bucket"
     few_points: str = "resample"
     render_image: bool = False
-    rgb_size: tuple[int, int] | None = None  # (H, W) of the `image` (render_image), resized from the render; None: as rendered
+    # (H, W) of the `image` (render_image), box-filtered from the render (Diffusion Policy: 84 x 84); None: as rendered
+    rgb_size: tuple[int, int] | None = None
     render_depth: bool = False
     hide_sites: bool = True
     action_repeat: int = 2  # simulator steps per action (DP3's)

@@ -47,7 +47,8 @@ class MetaWorldConfig:
     fps: str = "bucket"  # "bucket" (QuickFPS) or "exact"
     few_points: str = "resample"  # a crop with fewer than n_points: repeat points and warn, or "error"
     render_image: bool = False
-    rgb_size: tuple[int, int] | None = None  # (H, W) of the `image` (render_image), resized from the render; None: as rendered
+    # (H, W) of the `image` (render_image), box-filtered from the render (Diffusion Policy: 84 x 84); None: as rendered
+    rgb_size: tuple[int, int] | None = None
     render_depth: bool = False
     hide_sites: bool = True  # goal and target markers are not part of the scene a camera would see
     max_episode_steps: int = 200  # DP3's episode length for MetaWorld

@@ -42,7 +42,8 @@ def make_policy(head: str, config: PolicyConfig | None = None, **overrides: Any)
 __all__ = [
     "AlignedDiffusionConfig", "AlignedDiffusionPolicy", "AlignedRegressionConfig", "AlignedRegressionPolicy",
     "POLICIES", "Policy", "PolicyConfig", "BridgeConfig", "BridgePolicy", "DiffusionConfig", "DiffusionPolicy",
-    "FlowConfig", "FlowPolicy", "ImageDiffusionConfig", "ImageDiffusionPolicy", "NonFiniteActionError", "RegressionConfig", "RegressionPolicy", "VitaConfig", "VitaPolicy",
+    "FlowConfig", "FlowPolicy", "ImageDiffusionConfig", "ImageDiffusionPolicy", "NonFiniteActionError",
+    "RegressionConfig", "RegressionPolicy", "VitaConfig", "VitaPolicy",
     "load_policy",
     "make_config",
     "make_policy", "policy_types",

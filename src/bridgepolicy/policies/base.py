@@ -2,7 +2,8 @@
 
 A policy owns the shared stack (observation encoder, 1-D U-Net, normalizer). A head subclass only says
 how it builds its training target (``compute_loss``) and how it samples (``generate``), both in
-normalised units; a head with networks of its own in place of the U-Net says so (``uses_unet = False``). Everything a user touches lives here:
+normalised units; a head with networks of its own in place of the U-Net says so (``uses_unet = False``).
+Everything a user touches lives here:
 
 * ``forward(batch) -> (loss, metrics)`` for training;
 * ``predict_action_chunk(obs) -> (B, H, Da)`` in the units of the data;
@@ -12,8 +13,8 @@ normalised units; a head with networks of its own in place of the U-Net says so 
 Batch keys (``bridgepolicy.keys``): ``observation.state`` (B, To, Ds), ``observation.point_cloud``
 (B, To, N, C), ``action`` (B, H, Da); a head that reads images (``observation_keys``) takes
 ``observation.image`` (B, To, H, W, 3) in [0, 255] in place of the cloud. For ``select_action`` the
-observation may also be a single step: (B, Ds), (B, N, C), (B, H, W, 3). The config owns the data windows (``horizon``, ``n_obs_steps``, ``n_action_steps``):
-the training data is cut to ``config.windows``.
+observation may also be a single step: (B, Ds), (B, N, C), (B, H, W, 3). The config owns the data windows
+(``horizon``, ``n_obs_steps``, ``n_action_steps``): the training data is cut to ``config.windows``.
 """
 
 from __future__ import annotations
@@ -338,8 +339,8 @@ class Policy(nn.Module):
         """The image of an observation, checked: (B, *lead, H, W, 3) with values in [0, 255]."""
         H, W = self.config.image_encoder.image_size
         if IMAGE not in obs:
-            raise KeyError(f"missing key {IMAGE!r}: the {self.name} policy reads RGB images (B, {lead_text}{H}, {W}, 3); "
-                           f"got keys {sorted(obs)}")
+            raise KeyError(f"missing key {IMAGE!r}: the {self.name} policy reads RGB images "
+                           f"(B, {lead_text}{H}, {W}, 3); got keys {sorted(obs)}")
         image = _as_tensor(obs, IMAGE, self.device)
         if tuple(image.shape) != (B, *lead, H, W, 3):
             raise ValueError(f"{IMAGE!r} must have shape (B={B}, {lead_text}H={H}, W={W}, 3), got {tuple(image.shape)}"

@@ -7,8 +7,9 @@ Numpy arrays are packed as openpi's policy server packs them, a map {"__ndarray_
   training, the message size limit;
 * a request is a map with ``observation.state`` (To, Ds) and ``observation.point_cloud`` (To, N, C)
   (for a policy that reads images, ``observation.image`` (To, H, W, 3) instead of the cloud: the metadata's
-  ``observation_keys``), or each with a leading batch axis, float32 or float64 (images also uint8); optionally ``seed`` (int, makes the sample
-  reproducible), ``id`` (echoed back) and ``clip`` (false turns clipping off);
+  ``observation_keys``), or each with a leading batch axis, float32 or float64 (images also uint8);
+  optionally ``seed`` (int, makes the sample reproducible), ``id`` (echoed back) and ``clip`` (false turns
+  clipping off);
 * the reply holds ``action`` (H, Da) (or (B, H, Da)) float32, clipped to the training range,
   ``clipped`` (how many values were clipped), ``timing`` (the server's own milliseconds) and ``id``;
 * a request ``{"command": "stats"}`` returns the latency percentiles of the requests served so far;
