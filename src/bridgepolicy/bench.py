@@ -264,23 +264,21 @@ def cell_data(suite: Suite, cell: Cell) -> tuple[int, int]:
     return values["episodes"], values["n_points"]
 
 
-IMAGE_SIZE = (84, 84)  # the RGB frames of the datasets for the heads that read images (Diffusion Policy's size)
-
-
 def dataset_for(suite: Suite, task: str, data_dir: Path, episodes: int | None = None, n_points: int | None = None,
                 images: bool = False) -> Path:
     """The task's demonstrations (the suite's number and cloud size unless given), collected on first use
     (seeds 0, 1, ...; deterministic, so a smaller set is the start of a larger one). With ``images``, a copy
-    collected from the same seeds that also stores the camera's RGB frames at ``IMAGE_SIZE``: its clouds,
+    collected from the same seeds that also stores the camera's RGB frames at Diffusion Policy's 84 x 84: its clouds,
     states and actions are those of the set without them (``Demonstrations.fingerprint``)."""
     from bridgepolicy.data.collect import CollectConfig, collect
     from bridgepolicy.envs import registry
+    from bridgepolicy.networks.images import DP_IMAGE_SIZE
 
     episodes, n_points = episodes or suite.episodes, n_points or suite.n_points
-    suffix = f"_img{IMAGE_SIZE[0]}" if images else ""
+    suffix = f"_img{DP_IMAGE_SIZE[0]}" if images else ""
     path = data_dir / f"{task}_{episodes}ep_{n_points}pts{suffix}.zarr"
     if not path.exists():
-        env = registry.env_config(task, n_points=n_points, **({"rgb_size": IMAGE_SIZE} if images else {}))
+        env = registry.env_config(task, n_points=n_points, **({"rgb_size": DP_IMAGE_SIZE} if images else {}))
         collect(CollectConfig(episodes=episodes, env=env, save_image=images), out=path, progress=False)
     return path
 

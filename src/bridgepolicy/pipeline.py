@@ -35,15 +35,21 @@ class RunConfig:
 def run(config: RunConfig) -> dict[str, Any]:
     from bridgepolicy.data.collect import CollectConfig, collect
     from bridgepolicy.envs import registry
+    from bridgepolicy.keys import IMAGE
+    from bridgepolicy.networks.images import DP_IMAGE_SIZE
+    from bridgepolicy.policies import POLICIES
     from bridgepolicy.train import preset, train
 
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     data = out / f"{config.task}.zarr"
-    env = registry.env_config(config.task, n_points=config.n_points)
+    images = IMAGE in getattr(POLICIES.get(config.head), "observation_keys", ())  # dp: the RGB frames too
+    extra = {"rgb_size": DP_IMAGE_SIZE} if images else {}
+    env = registry.env_config(config.task, n_points=config.n_points, **extra)
     if not data.exists():
-        _, report = collect(CollectConfig(episodes=config.episodes, seed=config.seed, env=env), out=data)
+        _, report = collect(CollectConfig(episodes=config.episodes, seed=config.seed, env=env, save_image=images),
+                            out=data)
         print(f"collect: {report.summary()}", flush=True)
     t_collect = time.perf_counter() - t0
     overrides = dict(config.train)

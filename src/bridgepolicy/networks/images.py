@@ -24,11 +24,14 @@ from bridgepolicy.configs import Range, validate
 from bridgepolicy.networks.encoders import mlp
 
 
+DP_IMAGE_SIZE = (84, 84)  # (H, W): Diffusion Policy's images, what the datasets for image heads store
+
+
 @dataclass
 class ImageEncoderConfig:
     """Diffusion Policy's image encoder; the defaults are its ResNet-18 at DP's 84 x 84 with a 76 x 76 crop."""
 
-    image_size: tuple[int, int] = (84, 84)
+    image_size: tuple[int, int] = DP_IMAGE_SIZE
     """(H, W) of the images the policy takes (the dataset's and the camera's)."""
     crop_size: tuple[int, int] | None = None
     """(H, W) of the crop the ResNet sees: random in training, centred in evaluation. None: 76/84 of
