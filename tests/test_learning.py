@@ -53,8 +53,8 @@ def test_dp_produces_both_modes_from_images_of_the_state(coverage):
 
 def test_vita_maps_each_observation_to_one_chunk_short_of_either_mode(trained):
     """VITA's sampler is deterministic (Euler from z_obs): one chunk per observation, whatever the generator.
-    Measured after 300 steps (6 Euler steps): 0% of samples near a mode, RMS 0.534 from the nearest and 0.209
-    from the mean of the two (regression: 0.592 and 0.019)."""
+    Measured after 300 steps (6 Euler steps, D = 64): 0% of samples near a mode, RMS 0.489 from the nearest and
+    0.194 from the mean of the two (regression: 0.592 and 0.019)."""
     policy = trained("vita")
     stats = mode_coverage(policy)
     assert stats["frac_near_mode"] == 0.0

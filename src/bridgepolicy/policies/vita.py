@@ -9,7 +9,7 @@ noise; unlike it, the path runs in a learned latent space and the sampler is det
       + w_FLD |D(z_hat) - action|_1 + w_AE |D(z_act) - action|_1
 
 Sampling: action = D(Euler(v, z_obs, steps)). The shared observation encoder stands in for VITA's ResNet and
-the widths follow the U-Net preset (``width``); the U-Net itself is not built. Where this departs from
+the width follows the U-Net preset (``width``); the U-Net itself is not built. Where this departs from
 VITA's code: docs/heads.md.
 """
 
@@ -32,8 +32,9 @@ from bridgepolicy.policies.base import Policy, PolicyConfig
 @dataclass
 class VitaConfig(PolicyConfig):
     width: int | None = None
-    """D: the latent size and the width of every VITA network (VITA: 512). None: the U-Net preset's first
-    width (cpu 64, simple 128, paper 512), so that VITA scales with the preset as the other heads do."""
+    """D: the latent size and the width of every VITA network (VITA: 512). None: the width of the U-Net
+    preset's widest level, at most VITA's 512 (cpu 256, simple 384, paper 512): at `cpu` VITA then has
+    5.0 M parameters beside the U-Net heads' 5.4 M (docs/heads.md says why not the first width)."""
     flow_layers: int = 4
     """The flow network's modulated residual blocks."""
     mlp_ratio: float = 4.0
@@ -63,7 +64,7 @@ class VitaConfig(PolicyConfig):
 
     @property
     def latent_dim(self) -> int:
-        return self.width if self.width is not None else self.unet.down_dims[0]
+        return self.width if self.width is not None else min(512, self.unet.down_dims[-1])
 
 
 class VitaPolicy(Policy):
