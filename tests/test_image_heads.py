@@ -97,3 +97,12 @@ def test_ot_pairing_finds_the_permutation_of_least_squared_distance():
     assert torch.equal(ot_permutation(x0, x1), perm)
     with pytest.raises(ValueError, match=r"same shape \(B, D\)"):
         ot_permutation(x0, x1[:10])
+
+
+def test_collect_refuses_an_image_size_without_save_image(tmp_path, capsys):
+    from bridgepolicy.cli import main
+
+    out = tmp_path / "r.zarr"
+    assert main(["collect", "--task", "reach", "--episodes", "1", "--out", str(out), "--image-size", "84", "84"]) == 2
+    assert "--image-size sets the size of the stored RGB frames: add --save-image" in capsys.readouterr().err
+    assert not out.exists()

@@ -268,8 +268,8 @@ def dataset_for(suite: Suite, task: str, data_dir: Path, episodes: int | None = 
                 images: bool = False) -> Path:
     """The task's demonstrations (the suite's number and cloud size unless given), collected on first use
     (seeds 0, 1, ...; deterministic, so a smaller set is the start of a larger one). With ``images``, a copy
-    collected from the same seeds that also stores the camera's RGB frames at Diffusion Policy's 84 x 84: its clouds,
-    states and actions are those of the set without them (``Demonstrations.fingerprint``)."""
+    collected from the same seeds that also stores the camera's RGB frames at Diffusion Policy's 84 x 84: its
+    clouds, states and actions are those of the set without them (``Demonstrations.fingerprint``)."""
     from bridgepolicy.data.collect import CollectConfig, collect
     from bridgepolicy.envs import registry
     from bridgepolicy.networks.images import DP_IMAGE_SIZE

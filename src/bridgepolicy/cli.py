@@ -115,6 +115,8 @@ def _collect(args: argparse.Namespace) -> int:
     from bridgepolicy.data.collect import CollectConfig, collect
     from bridgepolicy.envs import registry
 
+    if args.image_size and not args.save_image:
+        raise ValueError("--image-size sets the size of the stored RGB frames: add --save-image to store them")
     fields = {"n_points": args.n_points, **({"camera": args.camera} if args.camera else {}),
               **({"rgb_size": tuple(args.image_size)} if args.image_size else {})}
     env = registry.env_config(args.task, **fields)
