@@ -284,10 +284,9 @@ def dataset_for(suite: Suite, task: str, data_dir: Path, episodes: int | None = 
 
 
 def reads_images(cell: Cell) -> bool:
-    from bridgepolicy.keys import IMAGE
-    from bridgepolicy.policies import POLICIES
+    from bridgepolicy.policies import reads_images as head_reads_images
 
-    return IMAGE in POLICIES[METHODS[cell.method]["head"]].observation_keys
+    return head_reads_images(METHODS[cell.method]["head"])
 
 
 def cell_dataset(suite: Suite, cell: Cell, data_dir: Path) -> Path:

@@ -35,16 +35,15 @@ class RunConfig:
 def run(config: RunConfig) -> dict[str, Any]:
     from bridgepolicy.data.collect import CollectConfig, collect
     from bridgepolicy.envs import registry
-    from bridgepolicy.keys import IMAGE
     from bridgepolicy.networks.images import DP_IMAGE_SIZE
-    from bridgepolicy.policies import POLICIES
+    from bridgepolicy.policies import reads_images
     from bridgepolicy.train import preset, train
 
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     data = out / f"{config.task}.zarr"
-    images = IMAGE in getattr(POLICIES.get(config.head), "observation_keys", ())  # dp: the RGB frames too
+    images = reads_images(config.head)  # dp: the RGB frames too
     extra = {"rgb_size": DP_IMAGE_SIZE} if images else {}
     env = registry.env_config(config.task, n_points=config.n_points, **extra)
     if not data.exists():

@@ -16,8 +16,8 @@ import torch
 
 from bridgepolicy.data.dataset import InMemoryWindows
 from bridgepolicy.data.synthetic import TwoModeProblem
-from bridgepolicy.keys import IMAGE, STATE
-from bridgepolicy.policies import POLICIES, Policy, load_policy
+from bridgepolicy.keys import STATE
+from bridgepolicy.policies import POLICIES, Policy, load_policy, reads_images
 from bridgepolicy.train import EvalSettings, TrainConfig, train
 
 
@@ -39,10 +39,6 @@ def tiny_overrides(problem: TwoModeProblem, head: str) -> dict[str, Any]:
         o["image_encoder"] = dict(image_size=[S, S], crop_size=[S - 2, S - 2], widths=[16, 32], blocks=[1, 1],
                                   state_out=32)
     return o
-
-
-def reads_images(head: str) -> bool:
-    return IMAGE in POLICIES[head].observation_keys
 
 
 def problem_for(head: str) -> TwoModeProblem:

@@ -34,8 +34,7 @@ from bridgepolicy.configs import Range, from_dict, read_json, to_dict, validate
 from bridgepolicy.data.dataset import (
     Demonstrations, WindowDataset, WindowSource, data_shapes, load_dataset, split_episodes,
 )
-from bridgepolicy.keys import IMAGE
-from bridgepolicy.policies import POLICIES, Policy, make_policy
+from bridgepolicy.policies import Policy, make_policy, reads_images
 from bridgepolicy.policies.base import load_policy
 
 
@@ -281,7 +280,7 @@ def build_policy(config: TrainConfig, shapes: dict[str, int]) -> Policy:
                              f"has {key}={value}")
     overrides.setdefault("n_points", shapes["n_points"])
     overrides.update({k: v for k, v in shapes.items() if k != "n_points"})
-    if image_size is not None and IMAGE in getattr(POLICIES.get(config.head), "observation_keys", ()):
+    if image_size is not None and reads_images(config.head):
         # the image encoder takes the data's image size (its crop must fit inside it)
         overrides["image_encoder"] = {"image_size": list(image_size), **overrides.get("image_encoder", {})}
     return make_policy(config.head, **overrides)

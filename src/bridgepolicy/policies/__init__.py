@@ -7,6 +7,7 @@ from __future__ import annotations
 from typing import Any
 
 from bridgepolicy.configs import from_dict
+from bridgepolicy.keys import IMAGE
 from bridgepolicy.policies.aligned import (
     AlignedDiffusionConfig, AlignedDiffusionPolicy, AlignedRegressionConfig, AlignedRegressionPolicy,
 )
@@ -31,6 +32,11 @@ def make_config(head: str, **overrides: Any) -> PolicyConfig:
     return from_dict(POLICIES[head].config_class, overrides)
 
 
+def reads_images(head: str) -> bool:
+    """Whether ``head`` reads RGB images (``observation.image``); False for an unknown head (its error comes later)."""
+    return IMAGE in getattr(POLICIES.get(head), "observation_keys", ())
+
+
 def make_policy(head: str, config: PolicyConfig | None = None, **overrides: Any) -> Policy:
     if config is None:
         config = make_config(head, **overrides)
@@ -46,5 +52,5 @@ __all__ = [
     "RegressionConfig", "RegressionPolicy", "VitaConfig", "VitaPolicy",
     "load_policy",
     "make_config",
-    "make_policy", "policy_types",
+    "make_policy", "policy_types", "reads_images",
 ]
