@@ -19,9 +19,9 @@ def test_the_ablation_plan_runs_each_shared_cell_once_and_the_decisive_axes_firs
     suite = get_suite("ablations")
     plan = cells(suite)
     ids = [c.id for c in plan]
-    assert len(ids) == len(set(ids)) == 243
+    assert len(ids) == len(set(ids)) == 245
     assert sum(c.eval_only for c in plan) == 72  # NFE: 3 tasks x 3 seeds x 2 methods x 4 values besides 10
-    assert sum(len(a.cells()) for a in AXES) == 309  # so 66 cells are shared between axes
+    assert sum(len(a.cells()) for a in AXES) == 313  # so 68 cells are shared between axes
     # the default BridgePolicy cell of pick-place-wall, seed 0, stands in nine axes (all but demos) and runs once
     default = "pick-place-wall__BridgePolicy__seed0"
     assert sum(default in {c.id for c in a.cells()} for a in AXES) == 9 and ids.count(default) == 1
@@ -32,7 +32,7 @@ def test_the_ablation_plan_runs_each_shared_cell_once_and_the_decisive_axes_firs
     assert all(c.eval_only for c in plan[-72:])
     every_view = {c.id for name, s in SUITES.items() if name != "ablations" for c in cells(s)}
     assert every_view == set(ids) and {s.results_folder for s in SUITES.values()} == {"ablations"}
-    assert len(check_configs(suite, plan)) == 243  # every cell's config is valid
+    assert len(check_configs(suite, plan)) == 245  # every cell's config is valid
     # a default cell's id names that cell only, not the variants that extend it
     assert [c.id for c in only(plan, [default])] == [default]
 
@@ -112,6 +112,45 @@ def _smoke_axes():
                                     episodes=smoke.episodes, n_points=smoke.n_points, folder="smoke-ablations")
 
 
+def _record(cell, rate: float, episodes: int = 20) -> dict:
+    return {"cell": cell.id, "task": cell.task, "method": cell.method, "seed": cell.seed, "sweep": list(cell.sweep),
+            "final_success_rate": rate, "config": {"eval": {"episodes": episodes}}}
+
+
+def test_the_reading_takes_the_seed_spread_once_every_task_has_two_seeds_and_names_what_moves_success():
+    from bridgepolicy.ablation_report import reading
+    from bridgepolicy.bench import Cell
+
+    off = Variant("off", "off", sweep=(("policy.alpha", 0.0),))
+    axis = Axis("x", "x", "?", ("a", "b"), (0, 1), (Variant("on"), off, Variant("DP3", method="DP3")), default="on")
+    rates = {("on", "a"): [0.5, 0.6], ("on", "b"): [0.4, 0.5], ("off", "a"): [0.9, 0.95], ("off", "b"): [0.85, 0.9],
+             ("DP3", "a"): [0.5, 0.55], ("DP3", "b"): [0.45, 0.5]}
+    records = {}
+    for v in axis.variants:
+        for task in axis.tasks:
+            for seed in axis.seeds:
+                cell = Cell(task, v.method, seed, v.sweep, v.label)
+                records[cell.id] = _record(cell, rates[(v.column, task)][seed])
+    text = reading([axis], records, {}, 12, 12)
+    row = next(line for line in text if line.startswith("| x | off | 4 (2 of 2) | "))
+    # pooled: 72 of 80 episodes against 40 of 80; over the tasks: (0.925 + 0.875) / 2 - (0.55 + 0.45) / 2
+    assert row.startswith("| x | off | 4 (2 of 2) | **+0.40 [") and row.count("**+0.40 [") == 2
+    assert text[-2] == "A default changes only on an interval with the seed spread that excludes 0; these do: x off " \
+                       + row.split(" | ")[-1].strip(" |*") + "."
+    rows = [line for line in text if line.startswith("| x | ")]
+    assert len(rows) == 3  # one against the default (DP3's own column is no setting of BridgePolicy's), two against DP3
+    dp3 = rows[1:]
+    assert [line.split(" | ")[1] for line in dp3] == ["default", "off"]
+    assert dp3[0].split(" | ")[3].startswith("+0.00 [")  # 40 of 80 successes on both sides
+    assert "With the seed spread, 1 of the 2 settings that have 2 seeds on every task differ from DP3 outside the " \
+           "interval: x off +0.40 [" in "\n".join(text)
+
+    records.pop(Cell("b", "BridgePolicy", 1, off.sweep, "off").id)  # task b has one pair left: no seed spread
+    text = reading([axis], records, {}, 11, 12)
+    assert next(line for line in text if line.startswith("| x | off | 3 (2 of 2) | ")).endswith(" | - |")
+    assert text[-2].endswith("none does yet, so every default stands.") and text[2].startswith("Provisional: 11 of 12")
+
+
 def test_a_smoke_ablation_runs_evaluates_saved_policies_and_reports_the_files_numbers(tmp_path, capsys):
     axes, suite = _smoke_axes()
     results, data, runs = tmp_path / "results", tmp_path / "data", tmp_path / "runs"
@@ -145,6 +184,11 @@ def test_a_smoke_ablation_runs_evaluates_saved_policies_and_reports_the_files_nu
         by_cell["reach__BridgePolicy__seed0"]["final_success_rate"]
     assert re.search(r"\| 0\.0 \| \**" + re.escape(f"{d:+.2f} ["), text)  # the alpha=0 row of the differences
     assert (tmp_path / "docs" / "img" / "ablation_alpha.png").is_file()
+    reading = text[text.index("## The reading"):].splitlines()
+    assert "Every axis is complete." in reading
+    assert next(line for line in reading if line.startswith("| alpha | 0.0 | 1 (1 of 1) | ")).count(f"{d:+.2f} [") == 1
+    lead = by_cell["reach__BridgePolicy__seed0"]["final_success_rate"] - by_cell["reach__DP3__seed0"]["final_success_rate"]
+    assert f"{lead:+.2f} [" in next(line for line in reading if line.startswith("| alpha | default | 1 (1 of 1) | "))
 
     # a cell's file made by another suite with this configuration is named; with another one it is refused
     borrowed = result_path(results, cells(suite)[1])

@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from dataclasses import dataclass
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from bridgepolicy.ablations import Axis
+from bridgepolicy.ablations import Axis, Variant
 from bridgepolicy.bench import Cell, Suite, cell_config, load_results
 from bridgepolicy.bench_report import (
     compute_cost, dataset_fingerprints, difference_interval, evaluation_words, fmt_seeds, seed_spread_difference,
@@ -132,11 +133,16 @@ def axis_section(axis: Axis, records: dict[str, dict[str, Any]], img_dir: Path) 
     return lines + [""]
 
 
-def _numeric(columns: list[str]) -> list[float] | None:
-    try:
-        return [float(c) for c in columns]
-    except ValueError:
-        return None
+def _numeric(columns: list[str]) -> list[float | None]:
+    """Each column's value where it is a number (alpha, demonstrations, sampling steps), else None (a reference
+    column such as DP3's)."""
+    out: list[float | None] = []
+    for c in columns:
+        try:
+            out.append(float(c))
+        except ValueError:
+            out.append(None)
+    return out
 
 
 def _plot(axis: Axis, table, png: Path) -> None:
@@ -144,7 +150,7 @@ def _plot(axis: Axis, table, png: Path) -> None:
     a line per task (and row); otherwise bars per column (mean over seeds), a circle per seed, grouped by task."""
     columns, rows = _columns(axis), axis.rows
     values = _numeric(columns)
-    if values is not None and len(values) >= 3:
+    if sum(v is not None for v in values) >= 3:
         return _plot_lines(axis, table, png, values)
     groups = [(t, r) for r in rows for t in axis.tasks]
     width = 0.8 / len(columns)
@@ -168,21 +174,27 @@ def _plot(axis: Axis, table, png: Path) -> None:
                      "outlined", fontsize=10, pad=30)
 
 
-def _plot_lines(axis: Axis, table, png: Path, values: list[float]) -> None:
+def _plot_lines(axis: Axis, table, png: Path, values: list[float | None]) -> None:
+    """Success against the numeric columns, a line per task (and row); a reference column (DP3's) is a dashed
+    horizontal line per task at its mean over seeds."""
     columns, rows = _columns(axis), axis.rows
+    numeric = [(x, c) for x, c in zip(values, columns) if x is not None]
+    xs_all = [x for x, _ in numeric]
     styles = ["-", "--", ":", "-."]
     with figure(png, (7, 4.2)) as (fig, ax):
         for i, row in enumerate(rows):
             for j, task in enumerate(axis.tasks):
-                pts = [(x, np.mean(v), len(v)) for x, col in zip(values, columns)
-                       if (v := _rates(table.get((task, row, col), [])))]
+                pts = [(x, np.mean(v)) for x, col in numeric if (v := _rates(table.get((task, row, col), [])))]
                 if pts:
-                    xs, ys, _ = zip(*pts)
-                    ax.plot(xs, ys, styles[i % len(styles)], marker="o", ms=4, color=f"C{j}",
+                    ax.plot(*zip(*pts), styles[i % len(styles)], marker="o", ms=4, color=f"C{j}",
                             label=f"{task}" + (f" ({row})" if row else ""))
-        ax.set_xscale("log" if min(values) > 0 else "symlog", **({} if min(values) > 0 else {"linthresh": 0.5}))
-        ax.set_xticks(values)
-        ax.set_xticklabels(columns)
+                for col in (c for x, c in zip(values, columns) if x is None):
+                    if v := _rates(table.get((task, row, col), [])):
+                        ax.axhline(np.mean(v), color=f"C{j}", lw=1.0, ls="--", alpha=0.7,
+                                   label=f"{task}: {col}")
+        ax.set_xscale("log" if min(xs_all) > 0 else "symlog", **({} if min(xs_all) > 0 else {"linthresh": 0.5}))
+        ax.set_xticks(xs_all)
+        ax.set_xticklabels([c for _, c in numeric])
         ax.axvline(values[columns.index(axis.default)], color="grey", lw=0.8, ls=":")
         ax.set_xlabel(axis.title.split(" (")[0])
         ax.set_ylabel("final success rate (mean over seeds)")
@@ -211,34 +223,241 @@ def _borrowed(suite: Suite, records: list[dict[str, Any]], plan: dict[str, Cell]
             for name, cells in sorted(other.items())]
 
 
-def against_float32(suite: Suite, records: list[dict[str, Any]], reference: list[dict[str, Any]]) -> list[str]:
-    """The section comparing the unswept cells here (fast path) with the same cells of cpu8 (float32): per method,
-    the mean paired difference in final success and its 95% t interval."""
+@dataclass(frozen=True)
+class Float32Pairs:
+    """One method's unswept cells here (fast path) against the same cells of cpu8 (float32)."""
+
+    pairs: int
+    mean: float  # fast minus float32, final success
+    half: float | None  # of the 95% t interval; None with one pair
+    fast_mean: float
+    float32_mean: float
+
+    @property
+    def excludes_zero(self) -> bool:
+        return self.half is not None and abs(self.mean) > self.half
+
+
+def float32_pairs(suite: Suite, records: list[dict[str, Any]], reference: list[dict[str, Any]]
+                  ) -> dict[str, Float32Pairs]:
+    """Per method, the mean paired difference in final success of the fast-path cells and cpu8's float32 ones."""
     from scipy import stats
 
     ref = {(r["task"], r["method"], r["seed"]): r for r in reference if not r.get("sweep")}
-    lines = ["## The default cells against cpu8's float32 cells", "", TEXT["float32"], "",
-             table_row(["method", "pairs", "mean fast - float32", "95% interval", "fast mean", "float32 mean"]),
-             "|---|---|---|---|---|---|"]
-    found = False
+    out = {}
     for method in suite.methods:
         pairs = [(r, ref[k]) for r in records if not r["sweep"] and r["method"] == method
                  and (k := (r["task"], r["method"], r["seed"])) in ref]
         if not pairs:
             continue
-        found = True
         diffs = [a["final_success_rate"] - b["final_success_rate"] for a, b in pairs]
-        mean = float(np.mean(diffs))
         half = (float(stats.t.ppf(0.975, len(diffs) - 1) * np.std(diffs, ddof=1) / len(diffs) ** 0.5)
                 if len(diffs) > 1 else None)
-        interval = "-"
-        if half is not None:
-            interval = f"[{mean - half:+.3f}, {mean + half:+.3f}]"
-            interval = f"**{interval}**" if abs(mean) > half else interval
-        lines.append(table_row([method, str(len(pairs)), f"{mean:+.3f}", interval,
-                                f"{np.mean([a['final_success_rate'] for a, _ in pairs]):.2f}",
-                                f"{np.mean([b['final_success_rate'] for _, b in pairs]):.2f}"]))
-    return lines + [""] if found else []
+        out[method] = Float32Pairs(len(pairs), float(np.mean(diffs)), half,
+                                   float(np.mean([a["final_success_rate"] for a, _ in pairs])),
+                                   float(np.mean([b["final_success_rate"] for _, b in pairs])))
+    return out
+
+
+def _f32_interval(p: Float32Pairs) -> str:
+    if p.half is None:
+        return "-"
+    text = f"[{p.mean - p.half:+.3f}, {p.mean + p.half:+.3f}]"
+    return f"**{text}**" if p.excludes_zero else text
+
+
+def against_float32(pairs: dict[str, Float32Pairs]) -> list[str]:
+    """The section comparing the unswept cells here (fast path) with the same cells of cpu8 (float32)."""
+    if not pairs:
+        return []
+    lines = ["## The default cells against cpu8's float32 cells", "", TEXT["float32"], "",
+             table_row(["method", "pairs", "mean fast - float32", "95% interval", "fast mean", "float32 mean"]),
+             "|---|---|---|---|---|---|"]
+    for method, p in pairs.items():
+        lines.append(table_row([method, str(p.pairs), f"{p.mean:+.3f}", _f32_interval(p), f"{p.fast_mean:.2f}",
+                                f"{p.float32_mean:.2f}"]))
+    return lines + [""]
+
+
+@dataclass(frozen=True)
+class Contrast:
+    """Cells of one column against cells of another, paired by task and seed."""
+
+    axis: str
+    name: str
+    tasks: tuple[str, ...]
+    pairs: dict[str, list[tuple[dict, dict]]]  # task -> (this cell's record, the other's), one per seed both have
+
+    @property
+    def n_pairs(self) -> int:
+        return sum(len(v) for v in self.pairs.values())
+
+    def pooled(self) -> tuple[float, float, float] | None:
+        """The difference with the episodes of every pair pooled (Newcombe); None without a pair."""
+        ours = [a for v in self.pairs.values() for a, _ in v]
+        theirs = [b for v in self.pairs.values() for _, b in v]
+        return difference_interval(*pooled_successes(ours), *pooled_successes(theirs)) if ours else None
+
+    def over_tasks(self) -> tuple[float, float, float] | None:
+        """The mean over the tasks with the seed spread (Welch); None unless every task has 2 pairs or more."""
+        if any(len(self.pairs.get(t, [])) < 2 for t in self.tasks):
+            return None
+        return seed_spread_difference({t: _rates([a for a, _ in self.pairs[t]]) for t in self.tasks},
+                                      {t: _rates([b for _, b in self.pairs[t]]) for t in self.tasks})
+
+
+def _variant_records(axis: Axis, v: Variant, records: dict[str, dict[str, Any]]) -> dict[tuple[str, int], dict]:
+    out = {}
+    for task in axis.tasks:
+        for seed in axis.seeds:
+            rec = records.get(Cell(task, v.method, seed, v.sweep, v.label).id)
+            if rec is not None and rec.get("final_success_rate") is not None:
+                out[(task, seed)] = rec
+    return out
+
+
+def _contrast(axis: Axis, name: str, a: dict[tuple[str, int], dict], b: dict[tuple[str, int], dict]) -> Contrast:
+    pairs: dict[str, list[tuple[dict, dict]]] = defaultdict(list)
+    for key in sorted(set(a) & set(b)):
+        pairs[key[0]].append((a[key], b[key]))
+    return Contrast(axis.name, name, axis.tasks, dict(pairs))
+
+
+def against_defaults(axes: list[Axis], records: dict[str, dict[str, Any]]) -> list[Contrast]:
+    """Every variant against its axis's default in the same row, but a plain DP3 reference column (the contrasts
+    with DP3 are ``against_dp3``'s)."""
+    out = []
+    for axis in axes:
+        default = {v.row: v for v in axis.variants if v.column == axis.default}
+        for v in axis.variants:
+            if v.column != axis.default and not (v.method == "DP3" and not v.row):
+                name = f"{v.row} {v.column}" if v.row else v.column
+                out.append(_contrast(axis, name, _variant_records(axis, v, records),
+                                     _variant_records(axis, default[v.row], records)))
+    return out
+
+
+def against_dp3(axes: list[Axis], records: dict[str, dict[str, Any]]) -> list[Contrast]:
+    """BridgePolicy at every setting of the axes against DP3 on the same tasks, seeds and demonstrations: the DP3
+    column of an axis that has a DP3 row (demonstrations, points, sampling steps), plain DP3 otherwise. A setting
+    that two axes share on the same tasks counts once."""
+    out, seen = [], set()
+    for axis in axes:
+        dp3_row = {v.column: v for v in axis.variants if v.method == "DP3" and v.row == "DP3"}
+        for v in axis.variants:
+            key = (axis.tasks, axis.seeds, v.sweep, v.label)
+            if v.method != "BridgePolicy" or key in seen:
+                continue
+            seen.add(key)
+            partner = dp3_row.get(v.column, Variant("DP3", method="DP3"))
+            name = v.column if v.sweep else "default"
+            out.append(_contrast(axis, name, _variant_records(axis, v, records),
+                                 _variant_records(axis, partner, records)))
+    return out
+
+
+def _contrast_table(contrasts: list[Contrast]) -> list[str]:
+    """A row per contrast that has a pair; one line naming those that have none yet."""
+    lines = [table_row(["axis", "setting", "pairs (tasks)", "episodes pooled", "over the tasks, with the seed "
+                        "spread"]), "|---|---|---|---|---|"]
+    waiting = defaultdict(list)
+    for c in contrasts:
+        pooled, over = c.pooled(), c.over_tasks()
+        if pooled is None:
+            waiting[c.axis].append(c.name)
+            continue
+        lines.append(table_row([c.axis, c.name, f"{c.n_pairs} ({len(c.pairs)} of {len(c.tasks)})",
+                                _interval_text(*pooled), _interval_text(*over) if over else "-"]))
+    if len(lines) == 2:
+        lines = []
+    if waiting:
+        lines += ["", "No pair yet: " + "; ".join(f"{axis} ({', '.join(names)})" for axis, names in waiting.items())
+                  + "."]
+    return lines
+
+
+def _excluding(contrasts: list[Contrast], how: str) -> tuple[list[Contrast], list[tuple[Contrast, tuple]]]:
+    """(the contrasts that can be read this way, those of them whose interval excludes 0 with their estimate)."""
+    able = [(c, est) for c in contrasts if (est := getattr(c, how)()) is not None]
+    return [c for c, _ in able], [(c, est) for c, est in able if est[1] > 0 or est[2] < 0]
+
+
+def _names(found: list[tuple[Contrast, tuple]]) -> str:
+    return "; ".join(f"{c.axis} {c.name} {_interval_text(*est).strip('*')}" for c, est in found)
+
+
+def _findings(contrasts: list[Contrast], against: str) -> list[str]:
+    """Two sentences: what the seed-spread intervals say and what the pooled ones say."""
+    out = []
+    able, found = _excluding(contrasts, "over_tasks")
+    if not able:
+        out.append(f"No setting has 2 seeds on every task of its axis yet, so none can be read against {against} "
+                   "with the seed spread.")
+    else:
+        out.append(f"With the seed spread, {len(found)} of the {len(able)} settings that have 2 seeds on every task "
+                   f"differ from {against} outside the interval" + (f": {_names(found)}." if found else "."))
+    able, found = _excluding(contrasts, "pooled")
+    largest = sorted(((c, c.pooled()) for c in able), key=lambda ce: -abs(ce[1][0]))[:3]
+    if able:
+        out.append(f"With the episodes pooled (narrower than it should be: it leaves the seeds' spread out), "
+                   f"{len(found)} of {len(able)} differ outside the interval" + (f": {_names(found)}" if found else "")
+                   + f"; the largest differences are {_names(largest)}.")
+    return out
+
+
+def _fast_path_lean(f32: dict[str, Float32Pairs]) -> str:
+    """What the float32 check says of the BridgePolicy-DP3 contrasts made on the fast path."""
+    def said(method: str) -> str:
+        p = f32[method]
+        return f"{method}'s {p.mean:+.3f} {_f32_interval(p).strip('*')} over {p.pairs} pairs"
+
+    dp3, bp = f32["DP3"], f32.get("BridgePolicy")
+    text = ("Fast path minus float32 on the same cells (the section above): " + said("DP3")
+            + (f", {said('BridgePolicy')}" if bp else "") + ". ")
+    if not dp3.excludes_zero or (bp is not None and bp.excludes_zero):
+        return text + "That check does not show the fast path favouring either method."
+    return text + (f"The fast path costs DP3 success and is not shown to cost BridgePolicy any, so a BridgePolicy "
+                   f"lead over DP3 here overstates the float32 one (by about {-dp3.mean:.2f} if the shift holds)."
+                   if dp3.mean < 0 else "The fast path lifts DP3, so a BridgePolicy lead here understates the "
+                   "float32 one.")
+
+
+def _paragraphs(sentences: list[str]) -> list[str]:
+    return [x for s in sentences for x in (s, "")]
+
+
+def reading(axes: list[Axis], records: dict[str, dict[str, Any]], f32: dict[str, Float32Pairs],
+            done: int, total: int) -> list[str]:
+    """The page's last section: which settings move BridgePolicy's success, whether any puts it ahead of DP3, and
+    whether a default is an artefact of the small budget, each as the intervals of the result files say."""
+    defaults, dp3 = against_defaults(axes, records), against_dp3(axes, records)
+    trained = [c for c in defaults if c.axis != "nfe"]
+    lines = ["## The reading", "",
+             ("Every axis is complete." if done == total else
+              f"Provisional: {done} of {total} cells are in, so most intervals below are wide or absent; this "
+              "section is generated from the result files and changes as cells land."), "",
+             "**Which parts move BridgePolicy's success.** Each setting against its axis's default, paired by task "
+             "and seed (Newcombe's interval with the episodes pooled; over the tasks, Welch's with the seeds' "
+             "spread, once every task has 2 seeds). **Bold**: the interval excludes 0.", "",
+             *_contrast_table(defaults), "", *_paragraphs(_findings(trained, "the default"))]
+    lines += ["**Whether a setting puts BridgePolicy ahead of DP3.** BridgePolicy at each setting minus DP3 on the "
+              "same tasks, seeds and demonstrations (plain DP3 where the axis has no DP3 row; a task without DP3 "
+              "cells in this suite is left out).", "", *_contrast_table(dp3), "", *_paragraphs(_findings(dp3, "DP3"))]
+    if "DP3" in f32:
+        lines += _paragraphs([_fast_path_lean(f32)])
+    lines += ["**Whether a default is an artefact of the small budget.** The freeze point is the suspect (33 "
+              "of 2000 steps, inside the warmup).", ""]
+    aligner = [c for c in trained if c.axis == "aligner"]
+    if aligner:
+        lines += ["Against freezing at 33 steps: " + "; ".join(
+            f"{c.name} {_interval_text(*c.pooled()).strip('*')} pooled ({c.n_pairs} pairs)"
+            + (f", {_interval_text(*c.over_tasks()).strip('*')} with the seed spread" if c.over_tasks() else "")
+            for c in aligner if c.pooled()) + ".", ""]
+    _, moved = _excluding(trained, "over_tasks")
+    lines.append("A default changes only on an interval with the seed spread that excludes 0; "
+                 + ("none does yet, so every default stands." if not moved
+                    else f"these do: {_names(moved)}."))
+    return lines + [""]
 
 
 def load_ablation_records(results_dirs: list[Path]) -> dict[str, dict[str, Any]]:
@@ -287,6 +506,7 @@ def write_ablation_report(suite: Suite, results_dirs: list[Path], out_md: Path) 
     for axis in axes:
         lines += axis_section(axis, records, img_dir)
     float32 = [d.parent / "cpu8" for d in results_dirs if (d.parent / "cpu8").is_dir()]
-    if float32:
-        lines += against_float32(suite, mine, [r for d in float32[:1] for r in load_results(d)])
+    f32 = float32_pairs(suite, mine, [r for d in float32[:1] for r in load_results(d)]) if float32 else {}
+    lines += against_float32(f32)
+    lines += reading(axes, records, f32, len(mine), len(known))
     return write_page(out_md, lines)

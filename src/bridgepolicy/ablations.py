@@ -101,8 +101,9 @@ AXES: tuple[Axis, ...] = (
     Axis("alpha", "The weight alpha of the CLIP loss",
          "How much does the alignment loss's weight matter (0 trains the aligner by L_DB alone)?",
          ALPHA_TASKS, (0, 1),
-         tuple(Variant("1.0") if a == 1.0 else _bridge(f"{a}", f"alpha{a:g}", alpha=a)
-               for a in (0.0, 0.5, 1.0, 2.0, 5.0)),
+         (*(Variant("1.0") if a == 1.0 else _bridge(f"{a}", f"alpha{a:g}", alpha=a) for a in (0.0, 0.5, 1.0, 2.0, 5.0)),
+          # the reference for every axis on these tasks: is BridgePolicy at some setting ahead of DP3?
+          Variant("DP3 (no aligner)", method="DP3")),
          default="1.0", paper="Table 4 and the appendix's MetaWorld table"),
     Axis("lam-gamma", "The bridge's steady-state deviation lambda and terminal penalty gamma",
          "Do lambda (a standard deviation, x/255) and gamma move success?",
