@@ -154,11 +154,13 @@ def test_the_reading_takes_the_seed_spread_once_every_task_has_two_seeds_and_nam
 def test_a_smoke_ablation_runs_evaluates_saved_policies_and_reports_the_files_numbers(tmp_path, capsys):
     axes, suite = _smoke_axes()
     results, data, runs = tmp_path / "results", tmp_path / "data", tmp_path / "runs"
-    done = run_suite(suite, results, data, runs, jobs=2)  # two worker processes: the training cells, then the rest
+    done = run_suite(suite, results, data, runs, jobs=2)  # two workers: each trains a cell, then evaluates its policy
     assert sorted(r["cell"] for r in done) == sorted(c.id for c in cells(suite)) and len(done) == 5
-    trained, evaluated = [r for r in done if not r.get("evaluates")], [r for r in done if r.get("evaluates")]
-    assert max(r["finished_at"] for r in trained) <= min(r["started_at"] for r in evaluated)
     by_cell = {r["cell"]: r for r in done}
+    evaluated = [r for r in done if r.get("evaluates")]
+    assert len(evaluated) == 2 and all(by_cell[r["evaluates"]]["finished_at"] <= r["started_at"] for r in evaluated)
+    # each right after its source, by the same worker (records come back by worker, in the order it ran them)
+    assert all(done[done.index(by_cell[r["evaluates"]]) + 1] is r for r in evaluated)
     nfe1 = by_cell["reach__BridgePolicy__seed0__nfe1"]
     assert nfe1["evaluates"] == "reach__BridgePolicy__seed0"
     assert nfe1["source_policy_final_success_rate"] == by_cell["reach__BridgePolicy__seed0"]["final_success_rate"]

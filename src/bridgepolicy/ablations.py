@@ -157,7 +157,8 @@ def axes_suite(name: str, axes: list[Axis], description: str, train: dict[str, A
 
     The cells run the decisive axes first, then the other trained ones, then the evaluation-only ones; within
     each of the three, seed-major across the axes, so that a partial run holds every axis of the group at its
-    first seeds."""
+    first seeds. The runner (``bench.run_suite``) evaluates each evaluation-only cell right after its source
+    trains, while the policy is on disk."""
     def group(a: Axis) -> int:
         return 2 if a.eval_only else 0 if a.name in DECISIVE else 1
 

@@ -484,32 +484,36 @@ def run_suite(
         raise ValueError(f"jobs must be at least 1, got {jobs}")
     _git_commit()  # before the first cell: a commit made while the suite runs is not the code running
     deadline = None if minutes is None else time.time() + minutes * 60
-    # Two phases: the cells that train first, then the evaluation-only cells, whose trained policies the first
-    # phase made or (a source trained elsewhere, its policy not here) trains again, once for all its evaluations.
+    # An evaluation-only cell runs right after its source, in the same worker, while the trained policy is on
+    # disk (a new machine has lost the policies of the runs before it); a source whose policy is gone and that is
+    # not to be trained anyway is trained again, once for all its evaluations. Evaluations whose source's policy
+    # is here run last.
     evals = [c for c in todo if c.eval_only]
     trains = [c for c in todo if not c.eval_only]
     trains += list(dict.fromkeys(c.source for c in evals if needs_training(c, work_dir) and c.source not in trains))
-    numbered = list(enumerate(trains + evals, 1))
-    phases = [numbered[:len(trains)], numbered[len(trains):]]
+    groups = [[t, *(c for c in evals if c.source == t)] for t in trains]
+    groups += [[c] for c in evals if c.source not in trains]
+    order = [c for g in groups for c in g]
+    number = {c: k for k, c in enumerate(order, 1)}
+    groups = [[(number[c], c) for c in g] for g in groups]
     if jobs == 1:
-        return [rec for phase in phases
-                for rec in _run_cells(suite, phase, len(numbered), results_dir, data_dir, work_dir, deadline, minutes)]
+        return _run_cells(suite, [kc for g in groups for kc in g], len(order), results_dir, data_dir, work_dir,
+                          deadline, minutes)
     for task, episodes, n_points, images in dict.fromkeys((c.task, *cell_data(suite, c), reads_images(c))
-                                                          for c in trains + evals):
+                                                          for c in order):
         dataset_for(suite, task, data_dir, episodes, n_points, images)  # here, not by two workers at once
     most = max(threads)
     busy = f" ({jobs} x {most} threads on {os.cpu_count()} cores: more threads than cores)" \
         if most and jobs * most > (os.cpu_count() or 1) else ""
-    print(f"bench {suite.name}: {len(numbered)} cells, {jobs} at a time{busy}", flush=True)
+    print(f"bench {suite.name}: {len(order)} cells, {jobs} at a time{busy}", flush=True)
     done, failures = [], []
-    job = functools.partial(_one_cell, suite, len(numbered), results_dir, data_dir, work_dir, deadline, minutes, jobs)
+    job = functools.partial(_one_cell, suite, len(order), results_dir, data_dir, work_dir, deadline, minutes, jobs)
     # a fresh interpreter per worker (torch's thread pool is not fork-safe); each worker takes the next cell
     # when it is free, so a slow cell does not hold the others up
     with multiprocessing.get_context("spawn").Pool(jobs, maxtasksperchild=1) as pool:
-        for phase in phases:
-            for rec, error in pool.imap_unordered(job, phase, chunksize=1):
-                done += [rec] if rec else []
-                failures += [error] if error else []
+        for recs, error in pool.imap_unordered(job, groups, chunksize=1):
+            done += recs
+            failures += [error] if error else []
     if failures:
         raise RuntimeError(f"bench {suite.name}: {len(failures)} cell(s) failed; the others are saved and a rerun "
                            "does the rest:\n" + "\n".join(failures))
@@ -517,22 +521,25 @@ def run_suite(
 
 
 def _one_cell(suite: Suite, total: int, results_dir: Path, data_dir: Path, work_dir: Path, deadline: float | None,
-              minutes: float | None, at_once: int, numbered: tuple[int, Cell]) -> tuple[dict | None, str | None]:
-    """A parallel worker's cell: its record (None if the time ran out first) and its error, if any."""
-    cell = numbered[1]
+              minutes: float | None, at_once: int, group: list[tuple[int, Cell]]) -> tuple[list[dict], str | None]:
+    """A parallel worker's share: a cell and the evaluation-only cells of its policy, numbered; their records
+    (fewer if the time ran out first) and the error that stopped them, if any."""
+    done: list[dict] = []
     try:
-        done = _run_cells(suite, [numbered], total, results_dir, data_dir, work_dir, deadline, minutes, at_once)
-        return (done[0] if done else None), None
+        _run_cells(suite, group, total, results_dir, data_dir, work_dir, deadline, minutes, at_once, done)
+        return done, None
     except Exception:
         import traceback
 
-        return None, f"{cell.id}:\n{traceback.format_exc()}"
+        return done, f"{group[len(done)][1].id}:\n{traceback.format_exc()}"
 
 
 def _run_cells(suite: Suite, numbered: list[tuple[int, Cell]], total: int, results_dir: Path, data_dir: Path,
-               work_dir: Path, deadline: float | None, minutes: float | None, at_once: int = 1) -> list[dict]:
-    """Run cells (numbered k of ``total``) one after the other until the deadline would be passed."""
-    finished, done = load_results(results_dir), []
+               work_dir: Path, deadline: float | None, minutes: float | None, at_once: int = 1,
+               done: list[dict] | None = None) -> list[dict]:
+    """Run cells (numbered k of ``total``) one after the other until the deadline would be passed; their
+    records are appended to ``done`` as they finish (returned)."""
+    finished, done = load_results(results_dir), [] if done is None else done
     for i, (k, cell) in enumerate(numbered):
         if deadline is not None:
             left = deadline - time.time()
