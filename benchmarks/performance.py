@@ -14,13 +14,13 @@ passes of the U-Net at the same batch, measured in the same run.
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from bridgepolicy.bench import cpu_model
 from bridgepolicy.policies import make_policy
 from bridgepolicy.train import training_step
 
@@ -296,7 +296,7 @@ def main() -> None:
     if args.inference_only:
         inference_rows(args.presets, args.points)
         return
-    cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
+    cpu = cpu_model()
     gpu = torch.cuda.get_device_name(DEVICE) if DEVICE.type == "cuda" else "no GPU"
     inf = inference_rows(args.presets, args.points)
     tr = training_rows(args.presets, args.points, args.batch)

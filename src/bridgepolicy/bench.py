@@ -362,11 +362,28 @@ def _cell_record(suite: Suite, cell: Cell, config: "TrainConfig", data: Path) ->
 
 
 def _provenance(at_once: int) -> dict[str, Any]:
-    """The versions, commit and machine a record was made with."""
+    """The versions, commit and machine a record was made with (the CPU too: the fast path's speed, and the last
+    bits of any result, depend on it)."""
     import torch
 
+    from bridgepolicy.train import cpu_has_bf16
+
     return {"versions": _versions(), "git_commit": _git_commit(),
-            "machine": {"cpus": os.cpu_count(), "threads": torch.get_num_threads(), "cells_at_once": at_once}}
+            "machine": {"cpus": os.cpu_count(), "threads": torch.get_num_threads(), "cells_at_once": at_once,
+                        "cpu": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+                        "bf16_units": cpu_has_bf16()}}
+
+
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo on Linux), or what the platform says."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")),
+                        platform.processor())
+    except OSError:
+        return platform.processor() or platform.machine()
 
 
 def _write_record(results_dir: Path, cell: Cell, record: dict[str, Any]) -> None:

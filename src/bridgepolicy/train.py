@@ -147,6 +147,12 @@ class TrainResult:
     summary: dict[str, Any]  # what summary.json holds (empty on ranks other than 0)
 
 
+def cpu_has_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 in hardware (AVX512-BF16 or AMX). Without either, oneDNN emulates
+    bf16 matrix products, and bf16 autocast is slower than float32 (docs/performance.md)."""
+    return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+
+
 def resolve_device(name: str) -> torch.device:
     """A torch device from a name ("cpu", "cuda", "cuda:1", "auto": CUDA if there is one), refusing one that
     this torch cannot use, with the reason."""
@@ -350,6 +356,10 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
     total = config.epochs * steps_per_epoch if config.epochs else config.steps
     eval_every = config.eval.every_steps or config.eval.every_epochs * steps_per_epoch
 
+    if config.precision != "fp32" and device.type == "cpu" and not cpu_has_bf16() and rank == 0:
+        warnings.warn(f"precision={config.precision} on a CPU without bfloat16 units (no AVX512-BF16, no AMX): "
+                      "autocast is emulated and slower than fp32 here (3.76 against 0.95 s a step for a bridge "
+                      "cell on an AVX2-only CPU, docs/performance.md)", stacklevel=2)
     if policy.unet is not None:
         policy.unet.autocast = config.precision != "bf16-encoders"
     opt = torch.optim.AdamW(policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay,
