@@ -160,6 +160,19 @@ def test_a_bad_value_in_a_suite_or_its_sweep_is_refused_before_any_cell_runs(tmp
     assert not (tmp_path / "data").exists() and not (tmp_path / "runs").exists()
 
 
+def test_a_bf16_suite_on_a_cpu_without_bf16_units_says_it_will_be_slow(tmp_path, capsys, monkeypatch):
+    import bridgepolicy.train as train_module
+
+    for native in (False, True):
+        monkeypatch.setattr(train_module, "cpu_has_bf16", lambda: native)
+        for sweep in ("precision=bf16-encoders", "precision=fp32"):  # --minutes 0: the plan is checked, nothing runs
+            assert main(["bench", "--suite", "smoke", "--root", str(tmp_path), "--sweep", sweep, "--minutes", "0"]) == 0
+            out = capsys.readouterr().out
+            warned = "its cells train under bf16 autocast, and this CPU (" in out and "has no bfloat16 units" in out
+            assert warned == (not native and sweep.endswith("bf16-encoders")), (native, sweep, out)
+    assert not (tmp_path / "runs").exists()
+
+
 def test_results_from_two_machines_merge_into_one_report(tmp_path):
     a, b = tmp_path / "machine_a", tmp_path / "machine_b"
     assert main(["bench", "--suite", "smoke", "--shard", "0/2", "--root", str(a)]) == 0

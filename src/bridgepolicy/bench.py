@@ -495,7 +495,14 @@ def run_suite(
     chosen = shard(only(cells(suite, sweep), cell_ids), shard_spec)
     todo = [c for c in chosen if not result_path(results_dir, c).exists()]
     todo = todo[:limit] if limit else todo
-    threads = [c.threads for c in check_configs(suite, todo)]
+    configs = check_configs(suite, todo)
+    threads = [c.threads for c in configs]
+    from bridgepolicy.train import cpu_has_bf16
+
+    if any(c.precision != "fp32" and c.device == "cpu" for c in configs) and not cpu_has_bf16():
+        print(f"bench {suite.name}: its cells train under bf16 autocast, and this CPU ({cpu_model()}) has no bfloat16 "
+              "units: each training step will take several times as long as in float32 (docs/performance.md); "
+              "a machine whose CPU has AVX512-BF16 or AMX runs them faster", flush=True)
     jobs = min(jobs or default_jobs(threads), max(len(todo), 1))
     if jobs < 1:
         raise ValueError(f"jobs must be at least 1, got {jobs}")
