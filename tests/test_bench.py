@@ -57,6 +57,7 @@ def test_cell_costs_count_only_cells_that_ran_in_one_go_in_their_medians():
     assert cost.median_step_seconds == {"A": pytest.approx(0.3), "B": 0.3}  # the resumed cell left out
     assert cost.total_seconds == 605 and cost.hours_for(36) == pytest.approx(2.0) and cost.cpus == ["2"]
     assert CellCosts.of([]).hours_for(5) is None
+    assert cost.cpu_models == {"": 4}  # files that do not name their CPU
 
 
 def test_each_suite_has_a_report_of_its_own():
@@ -117,6 +118,11 @@ def test_a_suite_runs_skips_finished_cells_and_reports(tmp_path, capsys):
     minutes = np.median([r["cell_seconds"] for r in recs]) / 60
     assert f"a median cell took {minutes:.1f} min (2 cells that ran in one go)" in text
     assert f"BridgePolicy {recs[0]['seconds_per_step']:.2f}, DP3 {recs[1]['seconds_per_step']:.2f}" in text
+    # and the CPU they ran on, which the files name
+    machine = recs[0]["machine"]
+    assert machine["cpu"] and machine["cpu_capability"] and isinstance(machine["bf16_units"], bool)
+    cpu = f"{machine['cpu']} ({machine['cpu_capability']}, {'' if machine['bf16_units'] else 'no '}bf16 units)"
+    assert f"(CPU: {cpu} 2 cells; seconds differ between CPUs)" in text
     # the table's numbers are the files' numbers
     for f in files:
         r = json.loads(f.read_text())

@@ -11,6 +11,7 @@ and seed, so every head sees the same data.
 
 from __future__ import annotations
 
+import collections
 import copy
 import dataclasses
 import difflib
@@ -627,6 +628,7 @@ class CellCosts:
     cpus: list[str]
     cells_at_once: int = 1  # the most the finished cells ran at once
     precisions: list[str] = field(default_factory=lambda: ["fp32"])
+    cpu_models: dict[str, int] = field(default_factory=dict)  # cells per CPU ("" for files that do not name one)
 
     @classmethod
     def of(cls, records: list[dict[str, Any]]) -> "CellCosts":
@@ -644,6 +646,7 @@ class CellCosts:
             cpus=sorted({str(r.get("machine", {}).get("cpus")) for r in records}),
             cells_at_once=max((r.get("machine", {}).get("cells_at_once", 1) for r in whole), default=1),
             precisions=sorted({r["config"].get("precision", "fp32") for r in records if "config" in r}) or ["fp32"],
+            cpu_models=dict(collections.Counter(cpu_label(r.get("machine", {})) for r in records).most_common()),
         )
 
     def hours_for(self, n_cells: int) -> float | None:
@@ -652,6 +655,14 @@ class CellCosts:
         if self.median_cell_seconds is None:
             return None
         return n_cells * self.median_cell_seconds / self.cells_at_once / 3600
+
+
+def cpu_label(machine: dict[str, Any]) -> str:
+    """A result file's CPU in words ("AMD EPYC (AVX2, no bf16 units)"); "" where the file does not name it."""
+    if "cpu" not in machine:
+        return ""
+    units = "bf16 units" if machine.get("bf16_units") else "no bf16 units"
+    return f"{machine['cpu']} ({machine.get('cpu_capability', '?')}, {units})"
 
 
 def load_results(results_dir: Path) -> list[dict[str, Any]]:

@@ -180,8 +180,15 @@ def compute_cost(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
         f"{cost.median_cell_seconds / 60:.1f} min ({cost.whole_cells} cells that ran in one go); median seconds per "
         f"training step {per_step}"
         + (f"; the final evaluation a median {evals:.0f} s" if evals else "")
-        + f"; the {cost.cells} cells done took {cost.total_seconds / 3600:.1f} h in all;",
+        + f"; the {cost.cells} cells done took {cost.total_seconds / 3600:.1f} h in all"
+        + (f" (CPU: {_cpu_words(cost.cpu_models)}; seconds differ between CPUs)" if any(cost.cpu_models) else "") + ";",
     ]
+
+
+def _cpu_words(models: dict[str, int]) -> str:
+    """Cells per CPU, in words: "AMD EPYC (AVX2, no bf16 units) 4 cells, unnamed 95 (older files)"."""
+    return ", ".join(f"{cpu} {n} cell{'s' * (n != 1)}" if cpu else f"unnamed {n} (files made before they named it)"
+                     for cpu, n in models.items())
 
 
 def _header(suite: Suite, records: list[dict[str, Any]], title: str, detail: str = "", after: str = ""
