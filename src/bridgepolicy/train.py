@@ -358,8 +358,8 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
 
     if config.precision != "fp32" and device.type == "cpu" and not cpu_has_bf16() and rank == 0:
         warnings.warn(f"precision={config.precision} on a CPU without bfloat16 units (no AVX512-BF16, no AMX): "
-                      "autocast is emulated and slower than fp32 here (3.76 against 0.95 s a step for a bridge "
-                      "cell on an AVX2-only CPU, docs/performance.md)", stacklevel=2)
+                      "autocast is emulated and slower than fp32 here (a bridge step 3.6x slower on an AVX2-only "
+                      "CPU, docs/performance.md)", stacklevel=2)
     if policy.unet is not None:
         policy.unet.autocast = config.precision != "bf16-encoders"
     opt = torch.optim.AdamW(policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay,
