@@ -498,9 +498,9 @@ def run_suite(
     todo = todo[:limit] if limit else todo
     configs = check_configs(suite, todo)
     threads = [c.threads for c in configs]
-    from bridgepolicy.train import cpu_has_bf16
+    from bridgepolicy.train import bf16_emulated
 
-    if any(c.precision != "fp32" and c.device == "cpu" for c in configs) and not cpu_has_bf16():
+    if any(bf16_emulated(c.precision, c.device) for c in configs):
         print(f"bench {suite.name}: its cells train under bf16 autocast, and this CPU ({cpu_model()}) has no bfloat16 "
               "units: each training step will take several times as long as in float32 (docs/performance.md); "
               "a machine whose CPU has AVX512-BF16 or AMX runs them faster", flush=True)

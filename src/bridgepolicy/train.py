@@ -153,6 +153,11 @@ def cpu_has_bf16() -> bool:
     return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
 
 
+def bf16_emulated(precision: str, device_type: str) -> bool:
+    """Whether a run at ``precision`` on ``device_type`` would autocast to bfloat16 on a CPU without bf16 units."""
+    return precision != "fp32" and device_type == "cpu" and not cpu_has_bf16()
+
+
 def resolve_device(name: str) -> torch.device:
     """A torch device from a name ("cpu", "cuda", "cuda:1", "auto": CUDA if there is one), refusing one that
     this torch cannot use, with the reason."""
@@ -356,7 +361,7 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
     total = config.epochs * steps_per_epoch if config.epochs else config.steps
     eval_every = config.eval.every_steps or config.eval.every_epochs * steps_per_epoch
 
-    if config.precision != "fp32" and device.type == "cpu" and not cpu_has_bf16() and rank == 0:
+    if rank == 0 and bf16_emulated(config.precision, device.type):
         warnings.warn(f"precision={config.precision} on a CPU without bfloat16 units (no AVX512-BF16, no AMX): "
                       "autocast is emulated and slower than fp32 here (a bridge step 3.6x slower on an AVX2-only "
                       "CPU, docs/performance.md)", stacklevel=2)
