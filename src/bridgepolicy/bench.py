@@ -78,8 +78,8 @@ TABLE1_METHODS = (*PAPER_COMPARISON, "DP", "VITA")  # ... and its two other base
 
 
 # The fast path on a CPU (docs/performance.md): bf16 autocast but for the U-Net, AdamW's fused kernel, and one
-# thread per cell, so that the bench runs as many cells at once as there are cores. New suites train on it;
-# cpu8 and its learning curves were made in float32 on two threads, one cell at a time, and stay so.
+# thread per cell, so that the bench runs as many cells at once as there are cores. The ablations train on it;
+# cpu8, its learning curves and adroit3 train in float32 on two threads, one cell at a time.
 FAST_PATH: dict[str, Any] = dict(precision="bf16-encoders", fused_adamw=True, threads=1)
 
 
@@ -137,10 +137,12 @@ SUITES: dict[str, Suite] = {
         tasks=ADROIT_TASKS,
         methods=TABLE1_METHODS,
         seeds=(0, 1, 2),
-        train=_cpu_protocol(2000, eval_every=1000),
+        # float32 as cpu8, not the fast path: bf16 is emulated, 3.6x slower than float32, on a CPU without
+        # bf16 units (docs/performance.md), and float32 runs at one speed wherever the suite is resumed
+        train=_cpu_protocol(2000, eval_every=1000, fast=False),
         description="The paper's Adroit table at CPU scale: cpu8's protocol (10 demonstrations from the planner "
-                    "expert, 2000 steps, batch 64, 256 points, 20 evaluation episodes at step 1000 and at the end) "
-                    "on the fast path, for door, hammer and pen.",
+                    "expert, 2000 steps, batch 64, 256 points, float32, 20 evaluation episodes at step 1000 and at "
+                    "the end), for door, hammer and pen.",
         budget_note="the experts behind the demonstrations, and their success rates: [adroit.md](adroit.md)",
     ),
     "smoke": Suite(
