@@ -90,10 +90,11 @@ def _cpu_protocol(steps: int, eval_every: int, fast: bool = True) -> dict[str, A
                 **(FAST_PATH if fast else {}))
 
 
-def _curve(name: str, task: str, steps: int, description: str) -> Suite:
-    """The cpu8 protocol (in float32, as cpu8) on one task, one seed, evaluated every 500 steps."""
-    return Suite(name=name, tasks=(task,), methods=PAPER_COMPARISON, seeds=(0,), kind="curve",
-                 train=_cpu_protocol(steps, eval_every=500, fast=False),
+def _curve(name: str, task: str, steps: int, description: str, methods: tuple[str, ...] = PAPER_COMPARISON,
+           eval_every: int = 500) -> Suite:
+    """The cpu8 protocol (in float32, as cpu8) on one task, one seed, evaluated every ``eval_every`` steps."""
+    return Suite(name=name, tasks=(task,), methods=methods, seeds=(0,), kind="curve",
+                 train=_cpu_protocol(steps, eval_every=eval_every, fast=False),
                  description=description)
 
 
@@ -132,6 +133,10 @@ SUITES: dict[str, Suite] = {
                                "Is 2000 steps enough on a harder task? The cpu8 protocol on stick-pull (Very "
                                "Hard), where FlowPolicy was still climbing at step 2000, trained for 4000 steps "
                                "and evaluated every 500 (20 episodes each)."),
+    "curve-vita": _curve("curve-vita", "assembly", 6000,
+                         "Does VITA under-fit for want of steps? On assembly, where cpu8's VITA reached 0.15 and "
+                         "every U-Net head 1.00 (docs/heads.md), the cpu8 protocol for VITA trained for 6000 steps "
+                         "and evaluated every 1000 (20 episodes each).", methods=("VITA",), eval_every=1000),
     "adroit3": Suite(
         name="adroit3",
         tasks=ADROIT_TASKS,
