@@ -142,8 +142,8 @@ SUITES: dict[str, Suite] = {
         tasks=ADROIT_TASKS,
         methods=TABLE1_METHODS,
         seeds=(0, 1, 2),
-        # float32 as cpu8, not the fast path: bf16 is emulated, 3.6x slower than float32, on a CPU without
-        # bf16 units (docs/performance.md), and float32 runs at one speed wherever the suite is resumed
+        # float32 as cpu8, not the fast path: the fast path's gain needs bf16 units, and without them it is 3.6x
+        # slower than float32 (docs/performance.md); no adroit3 cell had run when this was chosen
         train=_cpu_protocol(2000, eval_every=1000, fast=False),
         description="The paper's Adroit table at CPU scale: cpu8's protocol (10 demonstrations from the planner "
                     "expert, 2000 steps, batch 64, 256 points, float32, 20 evaluation episodes at step 1000 and at "
