@@ -45,13 +45,17 @@ def fit_error(run: Path, dataset: str | None, seed: int, batch: int = 256) -> di
             action = policy.normalizer.normalize("action", b.pop(ACTION))
             obs = policy._prepare_obs(b, stacked=True)
             cond = policy.encode(obs)
-            pred.append(policy.generate(cond, obs, generator))
             true.append(action)
-            if policy.name == "vita":  # the autoencoder and the flow on their own
-                za = policy.action_encoder(action)
-                ae.append(policy.action_decoder(za))
-                z_err.append(sample_euler(policy.flow_net, policy.obs_to_latent(cond), c.num_inference_steps) - za)
-                z_act.append(za)
+            if policy.name != "vita":
+                pred.append(policy.generate(cond, obs, generator))
+                continue
+            # VITA's generate, D(Euler(z_obs)), with its latent kept: the flow and the autoencoder on their own
+            z_hat = sample_euler(policy.flow_net, policy.obs_to_latent(cond), c.num_inference_steps)
+            za = policy.action_encoder(action)
+            pred.append(policy.action_decoder(z_hat))
+            ae.append(policy.action_decoder(za))
+            z_err.append(z_hat - za)
+            z_act.append(za)
     pred, true = torch.cat(pred), torch.cat(true)
     executed = slice(c.n_obs_steps - 1, c.n_obs_steps - 1 + c.n_action_steps)
     row: dict[str, float | str] = {
