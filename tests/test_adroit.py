@@ -130,6 +130,23 @@ def test_a_seeded_planner_episode_is_identical_twice_and_differs_across_seeds(ta
     assert not np.array_equal(runs[0]["point_cloud"][0], runs[2]["point_cloud"][0])  # the door or board moved
 
 
+def test_a_smoothing_planner_moves_each_action_at_most_its_filter_allows():
+    """With smoothing s every executed action is s x the last + (1 - s) x a plan inside [-1, 1], so no
+    actuator moves more than 2 (1 - s) from one action to the next (the first from the rest pose, 0)."""
+    import dataclasses
+
+    env = make_env("adroit-door", n_points=64, max_episode_steps=5)
+    try:
+        expert = PlannerExpert("adroit-door", dataclasses.replace(SETTINGS["adroit-door"], samples=4, horizon=3,
+                                                                  sigma=1.0, smoothing=0.7))
+        actions = run_expert_episode(env, 0, expert=expert)[0]["action"]
+    finally:
+        env.close()
+    steps = np.abs(np.diff(np.concatenate([np.zeros((1, actions.shape[1])), actions]), axis=0))
+    assert steps.max() <= 0.6 + 1e-6
+    assert steps.max() > 0.1  # it does move
+
+
 def test_a_planner_opens_the_door_and_collect_keeps_it_with_its_provenance(tmp_path):
     """The default planner on one seeded door episode (about 40 s): the door is open at the end, and
     collect writes the episode with where its expert came from."""
@@ -140,6 +157,7 @@ def test_a_planner_opens_the_door_and_collect_keeps_it_with_its_provenance(tmp_p
     demos = load_dataset(out)
     assert demos.data["action"].shape == (100, 28) and demos.data["state"].shape == (100, 24)
     assert demos.attrs["simulator"] == "adroit" and "planner" in demos.attrs["source"]
+    assert demos.attrs["expert"]["smoothing"] == SETTINGS["adroit-door"].smoothing == 0.7
     assert demos.attrs["env"]["task"] == "adroit-door" and "gymnasium-robotics" in demos.attrs["versions"]
 
 

@@ -157,11 +157,11 @@ def collect(config: CollectConfig, out: str | Path | None = None, overwrite: boo
         env.close()
     report = CollectReport(kept, dropped, [len(e["action"]) for e in episodes], time.perf_counter() - t0)
     if out is not None:
-        write_dataset(out, episodes, _provenance(config, env_cfg, report), overwrite=overwrite)
+        write_dataset(out, episodes, _provenance(config, env_cfg, report, expert), overwrite=overwrite)
     return episodes, report
 
 
-def _provenance(config: CollectConfig, env_cfg, report: CollectReport) -> dict[str, Any]:
+def _provenance(config: CollectConfig, env_cfg, report: CollectReport, expert) -> dict[str, Any]:
     versions = {}
     sim = registry.simulator_of(env_cfg.task).name
     packages = {"metaworld": ("metaworld",), "adroit": ("gymnasium-robotics",)}.get(sim, ())
@@ -179,4 +179,6 @@ def _provenance(config: CollectConfig, env_cfg, report: CollectReport) -> dict[s
         "dropped_seeds": report.dropped_seeds,
         "steps_after_success": config.steps_after_success,
         "versions": versions,
+        # the expert's own settings where it has them (the Adroit planner's): what made these actions
+        **({"expert": expert.describe()} if hasattr(expert, "describe") else {}),
     }

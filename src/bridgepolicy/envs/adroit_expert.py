@@ -100,6 +100,8 @@ class PlannerSettings:
     action_cost: float = 0.0  # weight of the mean squared action (keeps a hand near its rest pose)
     grasp: Grasp | None = None  # plan in a grasp synergy's coordinates instead of every actuator's
     calm: Callable | None = None  # (sim, data) -> a factor on sigma at the current state
+    smoothing: float = 0.0  # the executed action: smoothing x the last one + (1 - smoothing) x the plan's
+    # (a first-order filter, which the rollouts model too); 0 executes the plan's first action as it is
 
     def describe(self) -> dict:
         """The settings as plain data (functions by name): what a measured rate was measured with."""
@@ -113,8 +115,10 @@ class PlannerSettings:
 
 
 SETTINGS: dict[str, PlannerSettings] = {
-    "adroit-door": PlannerSettings(_door_cost, {"reach": 2.0, "open": 4.0, "latch": 0.5}),
-    "adroit-hammer": PlannerSettings(_hammer_cost, {"grip": 5.0, "head": 6.0}, horizon=12, sigma=0.3,
+    # door and hammer execute filtered actions (smoothing 0.7) and explore wider to make up for the filter;
+    # without it their executed actions were the sampling noise's (docs/adroit.md, "Smooth demonstrations")
+    "adroit-door": PlannerSettings(_door_cost, {"reach": 2.0, "open": 4.0, "latch": 0.5}, sigma=0.6, smoothing=0.7),
+    "adroit-hammer": PlannerSettings(_hammer_cost, {"grip": 5.0, "head": 6.0}, horizon=12, sigma=0.8, smoothing=0.7,
                                      grasp=Grasp(free=("A_ARRx", "A_ARRy", "A_WRJ1", "A_WRJ0"))),
     "adroit-pen": PlannerSettings(_pen_cost, {"place": 30.0, "orient": 4.0}, samples=48, horizon=10, sigma=0.15,
                                   action_cost=2.0, calm=_pen_calm),
@@ -145,6 +149,7 @@ class PlannerExpert:
             self._free, self._open, self._closed = grasp.postures(names)
             self._plan = np.zeros((self.settings.horizon, len(self._free) + 1))
             self._plan[:, -1] = -1.0  # the hand starts open
+        self._last = self._plan[0].copy()  # the executed action, in plan coordinates
         self._rollout_data = mujoco.MjData(sim.model)
         self._kinematics_data = mujoco.MjData(sim.model)
 
@@ -172,7 +177,7 @@ class PlannerExpert:
         noise = self._rng.normal(0.0, sigma, (s.samples, *self._plan.shape))
         noise[0] = 0.0  # the current plan itself is always a candidate
         z = np.clip(self._plan[None] + noise, -1.0, 1.0)
-        actions = self._actions(z)
+        actions = self._actions(self._filtered(z))
         substeps = env.config.action_repeat * sim.frame_skip
         controls = np.repeat(sim.act_mean + actions * sim.act_rng, substeps, axis=1)
         states, _ = rollout.rollout(m, self._rollout_data, state, controls)
@@ -189,6 +194,17 @@ class PlannerExpert:
         weights = np.exp(-(costs - costs.min()) / (s.temperature * spread + 1e-9))
         weights /= weights.sum()
         self._plan = np.clip(self._plan + np.einsum("k,khu->hu", weights, z - self._plan[None]), -1.0, 1.0)
-        action = self._actions(self._plan[0]).astype(np.float32)
+        self._last = self._filtered(self._plan[None, :1])[0, 0]
         self._plan = np.concatenate([self._plan[1:], self._plan[-1:]])
-        return action
+        return self._actions(self._last).astype(np.float32)
+
+    def _filtered(self, z: np.ndarray) -> np.ndarray:
+        """Plans (samples, horizon, dims) to what is executed: each action the filter's output from the one
+        before it, starting from the last executed action."""
+        a = self.settings.smoothing
+        if not a:
+            return z
+        out, prev = np.empty_like(z), np.broadcast_to(self._last, z[:, 0].shape)
+        for h in range(z.shape[1]):
+            prev = out[:, h] = a * prev + (1.0 - a) * z[:, h]
+        return out
