@@ -6,7 +6,9 @@ each action the planner copies the environment's physics state, rolls ``samples`
 current plan (``horizon`` actions, each held for the task's action repeat) forward in MuJoCo
 (``mujoco.rollout``, in C), scores every rollout with a task cost that reads the simulator's state
 (privileged: object poses the policy never sees), and moves the plan towards the low-cost samples
-(softmax weights, Williams et al.'s MPPI). It executes the plan's first action and shifts the plan.
+(softmax weights, Williams et al.'s MPPI). It executes the plan's first action and shifts the plan; for
+the door and the hammer that action first goes through a first-order filter, which the rollouts model,
+because the unfiltered first action jumps by the sampling noise every step and a policy cannot learn that.
 For the hammer it plans in fewer coordinates: the arm and wrist directly, the fingers and thumb as one
 grasp-closure number (``Grasp``); sampling all 26 actuators kept losing the hammer after lifting it.
 
