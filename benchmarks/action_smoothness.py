@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import time
 
 import numpy as np
 
@@ -46,31 +45,22 @@ def measure_datasets(paths: list[str]) -> None:
 
 
 def probe_planner(task: str, seeds: list[int], overrides: dict) -> None:
+    from bridgepolicy.data.collect import expert_success
     from bridgepolicy.envs import registry
     from bridgepolicy.envs.adroit_expert import SETTINGS, PlannerExpert
 
     task = registry.resolve_task(task)
     expert = PlannerExpert(task, dataclasses.replace(SETTINGS[task], **overrides))
     env = registry.make_env(registry.env_config(task, n_points=64))
-    until_end = registry.success_rule(env.config) == "final"
     try:
         for seed in seeds:
-            t0 = time.perf_counter()
-            env.reset(seed=seed)
-            expert.reset(env, seed)
-            actions, first = [], None
-            while True:
-                actions.append(expert.act(env))
-                _, _, _, truncated, info = env.step(actions[-1], observe=False)
-                if info["success"] and first is None:
-                    first = len(actions)
-                if truncated or (info["success"] and not until_end):
-                    break
-            ok = registry.episode_succeeded(env.config, first, info["success"])
+            actions: list = []
+            r = expert_success(env, seed, expert, actions)
+            ok, first = r["success"], r["first_success_step"]
             step, lag1 = smoothness(np.asarray(actions, dtype=np.float64))
             print(f"{task} {overrides} seed {seed}: {'success' if ok else 'failure'} (first success at {first}), "
                   f"mean abs step change {step:.3f}, lag-1 autocorrelation {lag1:.2f}, "
-                  f"{time.perf_counter() - t0:.0f} s", flush=True)
+                  f"{r['seconds']:.0f} s", flush=True)
     finally:
         env.close()
 

@@ -98,9 +98,10 @@ def run_expert_episode(
     return {k: np.stack(v) for k, v in frames.items()}, ok
 
 
-def expert_success(env, seed: int, expert=None) -> dict[str, Any]:
+def expert_success(env, seed: int, expert=None, actions: list | None = None) -> dict[str, Any]:
     """One expert episode without rendering observations (the expert reads the simulator): whether it
-    succeeded by the task's rule, the step of its first success, and its seconds."""
+    succeeded by the task's rule, the step of its first success, and its seconds; the executed actions are
+    appended to ``actions`` when it is given."""
     expert = expert or registry.expert_policy(env.config.task)
     until_end = registry.success_rule(env.config) == "final"
     t0 = time.perf_counter()
@@ -108,7 +109,10 @@ def expert_success(env, seed: int, expert=None) -> dict[str, Any]:
     expert.reset(env, seed)
     first, t = None, 0
     while True:
-        _, _, _, truncated, info = env.step(expert.act(env), observe=False)
+        action = expert.act(env)
+        if actions is not None:
+            actions.append(action)
+        _, _, _, truncated, info = env.step(action, observe=False)
         t += 1
         if info["success"] and first is None:
             first = t
