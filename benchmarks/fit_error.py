@@ -14,6 +14,12 @@ named in ``policy/train_config.json`` unless ``--dataset`` names another. Prints
   latent, 1 when it does no better than the latents' mean.
 
 Stochastic heads are sampled with a seeded generator (``--seed``), one sample per window.
+
+``--channels 0-3 4-25`` adds the chunk L1 and the mean-chunk L1 over each group of action channels (the
+Adroit hammer's arm and wrist against its fingers, say): a mean over every channel can hide that the
+channels that move the hand to the object are the ones a policy has not learnt. ``--plot OUT.png`` draws,
+for the first run and two of its episodes, the demonstrated action of the first group's channels at each
+step against three sampled predictions (the first executed action of each window's chunk).
 """
 
 from __future__ import annotations
@@ -31,12 +37,40 @@ from bridgepolicy.keys import ACTION
 from bridgepolicy.policies.base import load_policy
 
 
-def fit_error(run: Path, dataset: str | None, seed: int, batch: int = 256) -> dict[str, float | str]:
+def parse_channels(groups: list[str], action_dim: int) -> list[tuple[str, list[int]]]:
+    """``["0-3", "4,7"]`` to named lists of channel indices, each checked against the action's width."""
+    out = []
+    for g in groups:
+        chans: list[int] = []
+        for part in g.split(","):
+            lo, sep, hi = part.partition("-")
+            try:
+                chans += list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
+            except ValueError:
+                raise SystemExit(f"--channels takes groups like 0-3 or 0,2,5; got {g!r}") from None
+        if not chans or min(chans) < 0 or max(chans) >= action_dim:
+            raise SystemExit(f"--channels {g}: the actions have channels 0-{action_dim - 1}")
+        out.append((g, chans))
+    return out
+
+
+def _load(run: Path, dataset: str | None):
     policy = load_policy(run / "policy").eval()
-    c = policy.config
     data = dataset or json.loads((run / "policy" / "train_config.json").read_text())["dataset"]
-    windows = WindowDataset(load_dataset(data), horizon=c.horizon, n_obs_steps=c.n_obs_steps,
-                            n_action_steps=c.n_action_steps, keys=policy.observation_keys)
+    return policy, load_dataset(data)
+
+
+def _windows(policy, demos, episodes=None) -> WindowDataset:
+    c = policy.config
+    return WindowDataset(demos, horizon=c.horizon, n_obs_steps=c.n_obs_steps, n_action_steps=c.n_action_steps,
+                         keys=policy.observation_keys, episodes=episodes)
+
+
+def fit_error(run: Path, dataset: str | None, seed: int, batch: int = 256,
+              channels: list[str] = ()) -> dict[str, float | str]:
+    policy, demos = _load(run, dataset)
+    c = policy.config
+    windows = _windows(policy, demos)
     generator = torch.Generator().manual_seed(seed)
     pred, true, ae, z_err, z_act = [], [], [], [], []
     with torch.inference_mode():
@@ -64,6 +98,9 @@ def fit_error(run: Path, dataset: str | None, seed: int, batch: int = 256) -> di
         "executed L1": float((pred - true)[:, executed].abs().mean()),
         "mean-action L1": float((true - true.mean(0)).abs().mean()),
     }
+    for name, chans in parse_channels(list(channels), true.shape[-1]):
+        row[f"chunk L1 [{name}]"] = float((pred - true)[..., chans].abs().mean())
+        row[f"mean-action L1 [{name}]"] = float((true - true.mean(0))[..., chans].abs().mean())
     if ae:
         za = torch.cat(z_act)
         row["AE L1"] = float((torch.cat(ae) - true).abs().mean())
@@ -72,20 +109,66 @@ def fit_error(run: Path, dataset: str | None, seed: int, batch: int = 256) -> di
     return row
 
 
+def plot_channels(run: Path, dataset: str | None, chans: list[int], out: Path, seed: int,
+                  episodes: tuple[int, ...] = (0, 5), samples: int = 3) -> None:
+    """Demonstrated against sampled first executed actions, step by step, for ``chans`` of two episodes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    policy, demos = _load(run, dataset)
+    c = policy.config
+    episodes = tuple(e for e in episodes if e < demos.n_episodes) or (0,)
+    fig, axes = plt.subplots(len(chans), len(episodes), figsize=(5.5 * len(episodes), 1.6 * len(chans)),
+                             squeeze=False, sharex="col")
+    k = c.n_obs_steps - 1  # the first executed action of each window's chunk
+    for col, e in enumerate(episodes):
+        windows = _windows(policy, demos, episodes=[e])
+        b = windows.batch(np.arange(len(windows)))
+        generator = torch.Generator().manual_seed(seed)
+        with torch.inference_mode():
+            true = policy.normalizer.normalize("action", b.pop(ACTION))
+            obs = policy._prepare_obs(b, stacked=True)
+            cond = policy.encode(obs)
+            preds = [policy.generate(cond, obs, generator) for _ in range(samples)]
+        for r, ch in enumerate(chans):
+            ax = axes[r, col]
+            ax.plot(true[:, k, ch], color="black", lw=1.4, label="demonstrated")
+            for i, p in enumerate(preds):
+                ax.plot(p[:, k, ch], lw=0.8, alpha=0.75, label="sampled" if i == 0 else None)
+            ax.set_ylim(-1.1, 1.1)
+            ax.set_ylabel(f"channel {ch}")
+        axes[0, col].set_title(f"{run.name}: episode {e}", fontsize=9)
+        axes[-1, col].set_xlabel("window (step of the episode)")
+    axes[0, 0].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(out, dpi=80)
+    print(f"wrote {out}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+", type=Path, help="run folders, each with policy/")
     ap.add_argument("--dataset", help="the demonstrations to compare with (default: the run's own)")
     ap.add_argument("--seed", type=int, default=0, help="the sampling generator's seed")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--channels", nargs="+", default=[], metavar="GROUP",
+                    help="groups of action channels to report apart, e.g. 0-3 4-25")
+    ap.add_argument("--plot", type=Path, metavar="OUT.png",
+                    help="draw the first group's channels (default 0-3), demonstrated against sampled")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    rows = [fit_error(run, args.dataset, args.seed) for run in args.runs]
+    rows = [fit_error(run, args.dataset, args.seed, channels=args.channels) for run in args.runs]
     columns = list(dict.fromkeys(k for r in rows for k in r))
     print("| " + " | ".join(columns) + " |")
     print("|" + "---|" * len(columns))
     for r in rows:
         print("| " + " | ".join(f"{r[k]:.3f}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k in columns) + " |")
+    if args.plot:
+        action_dim = load_policy(args.runs[0] / "policy").config.action_dim
+        _, chans = parse_channels(args.channels[:1] or ["0-3"], action_dim)[0]
+        plot_channels(args.runs[0], args.dataset, chans, args.plot, args.seed)
 
 
 if __name__ == "__main__":
