@@ -3,13 +3,17 @@
     .venv/bin/python benchmarks/action_smoothness.py data benchmarks/data/adroit-hammer_10ep_256pts.zarr [...]
     .venv/bin/python benchmarks/action_smoothness.py planner --task adroit-hammer --seeds 0 1 4 6 \\
         --set smoothing=0.7 --set sigma=0.8
+    .venv/bin/python benchmarks/action_smoothness.py replay --task adroit-hammer --seeds 0 1 2 --sigmas 1 2 3
 
-Both print, per episode or dataset, the mean step-to-step change of the actions |a_t - a_(t-1)|, and the
+``data`` and ``planner`` print, per episode or dataset, the mean step-to-step change of the actions |a_t - a_(t-1)|, and the
 lag-1 autocorrelation of each episode's actions about their mean (1: each action follows from the last;
 0: white noise). ``data`` measures a dataset's actions on the normaliser's [-1, 1] scale (the dataset's
 min and max per channel, what the policies learn) and adds their mean spread |a - mean|; ``planner`` runs
 the task's planner with the settings changed by ``--set`` (without rendering, seeded as ``collect`` seeds
 it) and measures the executed actions on the action space's [-1, 1], with whether the episode succeeded.
+``replay`` runs the task's planner as it is, then replays its executed actions open-loop from the same
+seed, as they were and smoothed by a zero-phase Gaussian of each ``--sigmas`` (in steps), and says which
+replays succeed: whether the planner's success rests on its feedback or would survive its jitter's removal.
 """
 
 from __future__ import annotations
@@ -65,6 +69,42 @@ def probe_planner(task: str, seeds: list[int], overrides: dict) -> None:
         env.close()
 
 
+def replay_smoothed(task: str, seeds: list[int], sigmas: list[float]) -> None:
+    from scipy.ndimage import gaussian_filter1d
+
+    from bridgepolicy.data.collect import expert_success
+    from bridgepolicy.envs import registry
+
+    task = registry.resolve_task(task)
+    env = registry.make_env(registry.env_config(task, n_points=64))
+    expert = registry.expert_policy(task)
+
+    def succeeds(seed: int, actions: np.ndarray) -> bool:
+        env.reset(seed=seed)
+        first = None
+        for t, a in enumerate(np.clip(actions, -1.0, 1.0).astype(np.float32)):
+            _, _, _, _, info = env.step(a, observe=False)
+            if info["success"] and first is None:
+                first = t + 1
+        return registry.episode_succeeded(env.config, first, info["success"])
+
+    word = {True: "success", False: "failure"}
+    try:
+        for seed in seeds:
+            actions: list = []
+            r = expert_success(env, seed, expert, actions)
+            a = np.asarray(actions, dtype=np.float64)
+            parts = [f"planner {word[r['success']]}", f"replayed {word[succeeds(seed, a)]}"]
+            for sigma in sigmas:
+                smooth = gaussian_filter1d(a, sigma, axis=0, mode="nearest")
+                step, lag1 = smoothness(smooth)
+                parts.append(f"smoothed (sigma {sigma:g}: step change {step:.3f}, lag-1 {lag1:.2f}) "
+                             f"{word[succeeds(seed, smooth)]}")
+            print(f"{task} seed {seed}: " + "; ".join(parts), flush=True)
+    finally:
+        env.close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -75,9 +115,17 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3])
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="a PlannerSettings field (a number), e.g. smoothing=0.7")
+    r = sub.add_parser("replay", help="the planner's actions replayed open-loop, as they were and smoothed")
+    r.add_argument("--task", required=True)
+    r.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3])
+    r.add_argument("--sigmas", type=float, nargs="+", default=[1.0, 2.0, 3.0],
+                   help="the smoothing Gaussians' standard deviations, in steps")
     args = ap.parse_args()
     if args.what == "data":
         measure_datasets(args.paths)
+        return
+    if args.what == "replay":
+        replay_smoothed(args.task, args.seeds, args.sigmas)
         return
     overrides = {}
     for item in args.set:
