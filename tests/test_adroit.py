@@ -73,6 +73,23 @@ def test_the_cloud_has_points_on_the_hand_and_on_the_object(task):
         env.close()
 
 
+@pytest.mark.parametrize("task, arm", [("adroit-door", ("ARTz", "ARRx", "ARRy", "ARRz")),
+                                       ("adroit-hammer", ("ARRx", "ARRy")), ("adroit-pen", ())])
+def test_the_arm_joints_join_the_state_before_the_hand_when_asked(task, arm):
+    env = make_env(task, n_points=64, arm_in_state=True)
+    try:
+        obs, _ = env.reset(seed=3)
+        m = env.sim.model
+        for _ in range(2):  # joints away from their reset values, so the order shows
+            obs, *_ = env.step(np.linspace(-0.5, 0.5, env.action_dim))
+        qpos = [env.sim.data.qpos[m.jnt_qposadr[m.joint(j).id]] for j in (*arm, *HAND_JOINTS)]
+        np.testing.assert_array_equal(obs["agent_pos"], np.asarray(qpos, dtype=np.float32))
+        assert env.observation_space["agent_pos"].shape == (24 + len(arm),)
+        assert registry.dims(env.config) == (24 + len(arm), env.action_dim)
+    finally:
+        env.close()
+
+
 def test_steps_hold_an_action_and_refuse_bad_ones():
     env = make_env("adroit-pen", n_points=64, max_episode_steps=3)
     try:

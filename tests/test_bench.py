@@ -11,6 +11,7 @@ from bridgepolicy.bench import SUITES, CellCosts, cells, get_suite, only, run_su
 from bridgepolicy.configs import parse_sweep
 from bridgepolicy.bench_report import default_report_path, paper_results
 from bridgepolicy.cli import main
+from bridgepolicy.data.dataset import load_dataset
 
 
 def test_cells_cover_the_suite_and_any_number_of_shards_holds_each_cell_exactly_once():
@@ -128,6 +129,23 @@ def test_a_suite_runs_skips_finished_cells_and_reports(tmp_path, capsys):
         r = json.loads(f.read_text())
         row = next(line for line in text.splitlines() if line.startswith(f"| {r['method']} (final)"))
         assert f"| {r['final_success_rate']:.2f} (n=1) |" in row
+
+
+def test_an_env_sweep_collects_its_own_demonstrations_and_evaluates_in_their_environment(tmp_path, capsys):
+    root = tmp_path / "bench"
+    args = ["bench", "--suite", "smoke", "--root", str(root), "--cell", "reach__BridgePolicy__seed0"]
+    assert main([*args, "--sweep", "env.camera=corner3"]) == 0
+    rec = json.loads((root / "results" / "smoke" / "reach__BridgePolicy__seed0__env.camera=corner3.json").read_text())
+    data = root / "data" / "reach_2ep_64pts_camera=corner3.zarr"
+    assert rec["dataset"]["path"] == str(data) and rec["sweep"] == {"env.camera": "corner3"}
+    assert "env" not in rec["config"] and "camera" not in rec["config"]["eval"]["env"]  # not a training value
+    assert load_dataset(data).attrs["env"]["camera"] == "corner3"
+    assert [p.name for p in (root / "data").iterdir()] == [data.name]
+    # a field the simulator's config lacks is refused, with the cell, before anything is collected
+    assert main([*args, "--sweep", "env.arm_in_state=true"]) == 2
+    assert "cell reach__BridgePolicy__seed0__env.arm_in_state=True: unknown config key 'arm_in_state' for " \
+           "MetaWorldConfig" in capsys.readouterr().err
+    assert [p.name for p in (root / "data").iterdir()] == [data.name]
 
 
 @pytest.mark.slow

@@ -46,8 +46,15 @@ METHODS: dict[str, dict[str, Any]] = {
     "DP": {"head": "dp"},  # Diffusion Policy on RGB images: DP3's head and U-Net, a ResNet-18 for the cloud
 }
 
-# Sweep keys that choose the demonstrations rather than the training config: the suite's fields of that name.
+# Sweep keys that choose the demonstrations rather than the training config: the suite's fields of that name,
+# and ``env.FIELD``: a field of the environment the demonstrations are collected in (and the policy evaluated
+# in, since evaluation takes its environment from the dataset), e.g. ``env.arm_in_state=true`` on Adroit.
 DATA_KEYS = ("episodes", "n_points")
+ENV_PREFIX = "env."
+
+
+def is_data_key(key: str) -> bool:
+    return key in DATA_KEYS or key.startswith(ENV_PREFIX)
 
 
 @dataclass
@@ -257,7 +264,7 @@ def cell_overrides(suite: Suite, cell: Cell) -> dict[str, Any]:
     method = copy.deepcopy(METHODS[cell.method])
     overrides = _merge(suite.train, method)
     for key, value in cell.sweep:
-        if key not in DATA_KEYS:
+        if not is_data_key(key):
             set_dotted(overrides, key, value)
     overrides["seed"] = cell.seed
     return overrides
@@ -272,22 +279,29 @@ def cell_data(suite: Suite, cell: Cell) -> tuple[int, int]:
     return values["episodes"], values["n_points"]
 
 
+def cell_env(cell: Cell) -> dict[str, Any]:
+    """The environment fields a cell's sweep sets (``env.arm_in_state=true`` -> ``{"arm_in_state": True}``)."""
+    return {k.removeprefix(ENV_PREFIX): v for k, v in cell.sweep if k.startswith(ENV_PREFIX)}
+
+
 def dataset_for(suite: Suite, task: str, data_dir: Path, episodes: int | None = None, n_points: int | None = None,
-                images: bool = False) -> Path:
+                images: bool = False, env: dict[str, Any] | None = None) -> Path:
     """The task's demonstrations (the suite's number and cloud size unless given), collected on first use
     (seeds 0, 1, ...; deterministic, so a smaller set is the start of a larger one). With ``images``, a copy
     collected from the same seeds that also stores the camera's RGB frames at Diffusion Policy's 84 x 84: its
-    clouds, states and actions are those of the set without them (``Demonstrations.fingerprint``)."""
+    clouds, states and actions are those of the set without them (``Demonstrations.fingerprint``). ``env``
+    sets fields of the environment they are collected in; the file's name lists them."""
     from bridgepolicy.data.collect import CollectConfig, collect
     from bridgepolicy.envs import registry
     from bridgepolicy.networks.images import DP_IMAGE_SIZE
 
-    episodes, n_points = episodes or suite.episodes, n_points or suite.n_points
-    suffix = f"_img{DP_IMAGE_SIZE[0]}" if images else ""
+    episodes, n_points, env = episodes or suite.episodes, n_points or suite.n_points, env or {}
+    suffix = "".join(f"_{k}={v}" for k, v in sorted(env.items())) + (f"_img{DP_IMAGE_SIZE[0]}" if images else "")
     path = data_dir / f"{task}_{episodes}ep_{n_points}pts{suffix}.zarr"
     if not path.exists():
-        env = registry.env_config(task, n_points=n_points, **({"rgb_size": DP_IMAGE_SIZE} if images else {}))
-        collect(CollectConfig(episodes=episodes, env=env, save_image=images), out=path, progress=False)
+        fields = {**env, "task": task, "n_points": n_points, **({"rgb_size": DP_IMAGE_SIZE} if images else {})}
+        config = registry.config_from_dict(fields)
+        collect(CollectConfig(episodes=episodes, env=config, save_image=images), out=path, progress=False)
     return path
 
 
@@ -298,7 +312,7 @@ def reads_images(cell: Cell) -> bool:
 
 
 def cell_dataset(suite: Suite, cell: Cell, data_dir: Path) -> Path:
-    return dataset_for(suite, cell.task, data_dir, *cell_data(suite, cell), images=reads_images(cell))
+    return dataset_for(suite, cell.task, data_dir, *cell_data(suite, cell), images=reads_images(cell), env=cell_env(cell))
 
 
 def result_path(results_dir: Path, cell: Cell) -> Path:
@@ -466,12 +480,15 @@ def run_eval_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, w
 def check_configs(suite: Suite, todo: list[Cell]) -> list["TrainConfig"]:
     """Every cell's training config, its policy config built too, so that a bad value in the suite or its
     sweep is refused (with its cell) before any data is collected or any cell runs."""
+    from bridgepolicy.envs import registry
     from bridgepolicy.policies import make_config
 
     configs = []
     for cell in todo:
         try:
             cell_data(suite, cell)
+            if cell_env(cell):
+                registry.config_from_dict({**cell_env(cell), "task": cell.task})
             if cell.eval_only:
                 eval_values(cell)
             configs.append(cell_config(suite, cell))
@@ -531,9 +548,8 @@ def run_suite(
     if jobs == 1:
         return _run_cells(suite, [kc for g in groups for kc in g], len(order), results_dir, data_dir, work_dir,
                           deadline, minutes)
-    for task, episodes, n_points, images in dict.fromkeys((c.task, *cell_data(suite, c), reads_images(c))
-                                                          for c in order):
-        dataset_for(suite, task, data_dir, episodes, n_points, images)  # here, not by two workers at once
+    for c in dict.fromkeys(order):  # here, not by two workers at once
+        cell_dataset(suite, c, data_dir)
     most = max(threads)
     busy = f" ({jobs} x {most} threads on {os.cpu_count()} cores: more threads than cores)" \
         if most and jobs * most > (os.cpu_count() or 1) else ""

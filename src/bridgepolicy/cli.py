@@ -107,19 +107,22 @@ def _collect_arguments(p: argparse.ArgumentParser) -> None:
                    help="the stored RGB frames' size, resized from the render (Diffusion Policy's: 84 84; default: "
                         "the render's, 128 x 128 for MetaWorld)")
     p.add_argument("--save-depth", action="store_true", help="also store the depth frames (data/depth)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="environment config overrides, e.g. --set arm_in_state=true (Adroit)")
     p.add_argument("--overwrite", action="store_true")
 
 
 @command("collect", "record successful expert demonstrations of a simulated task", _collect_arguments)
 def _collect(args: argparse.Namespace) -> int:
+    from bridgepolicy.configs import parse_assignments
     from bridgepolicy.data.collect import CollectConfig, collect
     from bridgepolicy.envs import registry
 
     if args.image_size and not args.save_image:
         raise ValueError("--image-size sets the size of the stored RGB frames: add --save-image to store them")
-    fields = {"n_points": args.n_points, **({"camera": args.camera} if args.camera else {}),
+    fields = {**parse_assignments(args.set), "n_points": args.n_points, **({"camera": args.camera} if args.camera else {}),
               **({"rgb_size": tuple(args.image_size)} if args.image_size else {})}
-    env = registry.env_config(args.task, **fields)
+    env = registry.config_from_dict({"task": args.task, **fields})
     config = CollectConfig(
         episodes=args.episodes, seed=args.seed, max_attempts=args.max_attempts,
         save_image=args.save_image, save_depth=args.save_depth, env=env,

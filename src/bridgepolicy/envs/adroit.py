@@ -9,7 +9,9 @@ docs/adroit.md; in short:
     intrinsics and pose, cropped in the world frame to the table's volume (table top and floor removed),
     farthest-point sampled to N = 512;
   * ``agent_pos`` (24,) float32: the hand's joint positions (wrist and fingers, WRJ1 ... THJ0), DP3's
-    robot state; the arm's joints are not in it (the cloud shows where the hand is);
+    robot state; the arm's joints are not in it (the cloud shows where the hand is). ``arm_in_state=True``
+    puts the arm's joints before them (door 4, hammer 2, pen none: every actuated joint, in the action's
+    order), a departure from DP3 for experts that, like the planner here, act on the arm's exact position;
   * action: the task's own, in [-1, 1] (door 28, hammer 26, pen 24 actuators: absolute joint targets),
     held for 2 simulator steps (DP3's action repeat); an episode is 100 such steps (the pen's 50): D4RL's
     horizons of 200 and 100 simulator steps.
@@ -53,6 +55,11 @@ class AdroitTask:
     about: str
     episode_steps: int = 100  # actions: D4RL's horizon (200 simulator steps; 100 for the pen) at DP3's repeat of 2
 
+    @property
+    def arm_joints(self) -> int:
+        """The arm's actuated joints, which come before the hand's 24 in the action (door 4, hammer 2, pen 0)."""
+        return self.action_dim - STATE_DIM
+
 
 TASKS: dict[str, AdroitTask] = {
     "adroit-door": AdroitTask("AdroitHandDoor-v1", 28, (-0.6, -0.5, 0.01), (0.6, 0.6, 1.0),
@@ -95,6 +102,7 @@ class AdroitConfig:
     hide_sites: bool = True
     action_repeat: int = 2  # simulator steps per action (DP3's)
     max_episode_steps: int | None = None  # actions per episode; None: the task's (door, hammer 100; pen 50)
+    arm_in_state: bool = False  # DP3's state is the hand's 24 joints; True puts the arm's joints before them
 
     LIMITS: ClassVar[dict[str, Range]] = {"n_points": Range(1), "max_episode_steps": Range(1),
                                           "action_repeat": Range(1)}
@@ -132,11 +140,14 @@ class AdroitPointCloudEnv(CameraCloud, gym.Env):
         spec = TASKS[cfg.task]
         self.env = gym.make(spec.gym_id).unwrapped  # no time limit or checker: this class counts steps
         model = self.env.model
-        self._state_idx = np.array([model.jnt_qposadr[model.joint(j).id] for j in HAND_JOINTS])
+        joints = [model.joint(j).id for j in HAND_JOINTS]
+        if cfg.arm_in_state:  # the actuators come arm first, so their first joints are the arm's
+            joints = [int(model.actuator_trnid[i, 0]) for i in range(spec.arm_joints)] + joints
+        self._state_idx = np.array([model.jnt_qposadr[j] for j in joints])
         self._palm = model.site("S_grasp").id
         self._open_camera(model)
         self.action_dim = spec.action_dim
-        self.observation_space = gym.spaces.Dict(cloud_spaces(cfg, STATE_DIM))
+        self.observation_space = gym.spaces.Dict(cloud_spaces(cfg, state_dim(cfg)))
         self.action_space = gym.spaces.Box(-1.0, 1.0, (spec.action_dim,), np.float32)
         self.raw_obs: np.ndarray | None = None  # gymnasium-robotics' state vector
         self._t = 0
@@ -189,6 +200,11 @@ EXPERT_SOURCE = "bridgepolicy's Adroit planner (sampling MPC on the simulator, e
 
 def action_dim(task: str) -> int:
     return TASKS[resolve_task(task)].action_dim
+
+
+def state_dim(config: AdroitConfig) -> int:
+    """The width of ``agent_pos``: the hand's 24 joints, with the arm's before them if ``arm_in_state``."""
+    return STATE_DIM + (TASKS[config.task].arm_joints if config.arm_in_state else 0)
 
 
 def task_group(task: str) -> str:

@@ -158,5 +158,9 @@ def action_dim(task: str) -> int:
     return ACTION_DIM
 
 
+def state_dim(config: MetaWorldConfig) -> int:
+    return STATE_DIM
+
+
 def task_group(task: str) -> str:
     return difficulty_of(task)

@@ -10,7 +10,7 @@ new simulator is one module (listed in ``SIMULATORS``) that defines:
     or "final" (it runs to its end and succeeds if the goal holds at the last step);
   * ``Env``: the gymnasium environment built from a ``Config`` (``reset(seed=)``, ``step(action, observe=)``,
     ``render_rgb``, ``full_cloud``, ``gripper_position``, ``raw_obs``, ``close``; observation dict with
-    ``point_cloud`` and ``agent_pos``), with ``STATE_DIM`` and ``action_dim(task)`` for its shapes;
+    ``point_cloud`` and ``agent_pos``), with ``state_dim(config)`` and ``action_dim(task)`` for its shapes;
   * ``expert_policy(task) -> Expert``: ``reset(env, seed)`` before an episode, ``act(env) -> action``;
     ``EXPERT_SOURCE``: a line naming where the experts come from, stored with every dataset;
   * ``task_group(task) -> str``: the group a report files the task under (MetaWorld's difficulty levels).
@@ -127,7 +127,7 @@ def expert_source(task: str) -> str:
 def dims(config: Any) -> tuple[int, int]:
     """(state_dim, action_dim) of the environment ``config`` makes."""
     module = _module_of(config)
-    return module.STATE_DIM, module.action_dim(config.task)
+    return module.state_dim(config), module.action_dim(config.task)
 
 
 def success_rule(config: Any) -> str:
