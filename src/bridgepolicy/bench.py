@@ -312,7 +312,8 @@ def reads_images(cell: Cell) -> bool:
 
 
 def cell_dataset(suite: Suite, cell: Cell, data_dir: Path) -> Path:
-    return dataset_for(suite, cell.task, data_dir, *cell_data(suite, cell), images=reads_images(cell), env=cell_env(cell))
+    return dataset_for(suite, cell.task, data_dir, *cell_data(suite, cell), images=reads_images(cell),
+                       env=cell_env(cell))
 
 
 def result_path(results_dir: Path, cell: Cell) -> Path:
@@ -548,7 +549,7 @@ def run_suite(
     if jobs == 1:
         return _run_cells(suite, [kc for g in groups for kc in g], len(order), results_dir, data_dir, work_dir,
                           deadline, minutes)
-    for c in dict.fromkeys(order):  # here, not by two workers at once
+    for c in order:  # here, not by two workers at once (a dataset already there is only looked up)
         cell_dataset(suite, c, data_dir)
     most = max(threads)
     busy = f" ({jobs} x {most} threads on {os.cpu_count()} cores: more threads than cores)" \
