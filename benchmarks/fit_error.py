@@ -70,6 +70,7 @@ def fit_error(run: Path, dataset: str | None, seed: int, batch: int = 256,
               channels: list[str] = ()) -> dict[str, float | str]:
     policy, demos = _load(run, dataset)
     c = policy.config
+    groups = parse_channels(list(channels), c.action_dim)  # before the minutes of sampling, not after
     windows = _windows(policy, demos)
     generator = torch.Generator().manual_seed(seed)
     pred, true, ae, z_err, z_act = [], [], [], [], []
@@ -98,7 +99,7 @@ def fit_error(run: Path, dataset: str | None, seed: int, batch: int = 256,
         "executed L1": float((pred - true)[:, executed].abs().mean()),
         "mean-action L1": float((true - true.mean(0)).abs().mean()),
     }
-    for name, chans in parse_channels(list(channels), true.shape[-1]):
+    for name, chans in groups:
         row[f"chunk L1 [{name}]"] = float((pred - true)[..., chans].abs().mean())
         row[f"mean-action L1 [{name}]"] = float((true - true.mean(0))[..., chans].abs().mean())
     if ae:
