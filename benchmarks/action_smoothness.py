@@ -5,15 +5,15 @@
         --set smoothing=0.7 --set sigma=0.8
     .venv/bin/python benchmarks/action_smoothness.py replay --task adroit-hammer --seeds 0 1 2 --sigmas 1 2 3
 
-``data`` and ``planner`` print, per episode or dataset, the mean step-to-step change of the actions |a_t - a_(t-1)|, and the
-lag-1 autocorrelation of each episode's actions about their mean (1: each action follows from the last;
-0: white noise). ``data`` measures a dataset's actions on the normaliser's [-1, 1] scale (the dataset's
-min and max per channel, what the policies learn) and adds their mean spread |a - mean|; ``planner`` runs
-the task's planner with the settings changed by ``--set`` (without rendering, seeded as ``collect`` seeds
+``data`` and ``planner`` print, per episode or dataset, the mean step-to-step change of the actions
+|a_t - a_(t-1)|, and the lag-1 autocorrelation of each episode's actions about their mean (1: each action follows
+from the last; 0: white noise). ``data`` measures a dataset's actions on the normaliser's [-1, 1] scale (the
+dataset's min and max per channel, what the policies learn) and adds their mean spread |a - mean|; ``planner``
+runs the task's planner with the settings changed by ``--set`` (without rendering, seeded as ``collect`` seeds
 it) and measures the executed actions on the action space's [-1, 1], with whether the episode succeeded.
-``replay`` runs the task's planner as it is, then replays its executed actions open-loop from the same
-seed, as they were and smoothed by a zero-phase Gaussian of each ``--sigmas`` (in steps), and says which
-replays succeed: whether the planner's success rests on its feedback or would survive its jitter's removal.
+``replay`` runs the task's planner as it is, then replays its executed actions open-loop from the same seed,
+as they were and smoothed by a zero-phase Gaussian of each ``--sigmas`` (in steps), and says which replays
+succeed: whether the planner's success rests on its feedback or would survive its jitter's removal.
 """
 
 from __future__ import annotations

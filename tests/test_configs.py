@@ -41,7 +41,8 @@ def test_train_refuses_a_bad_value_before_it_reads_the_dataset_or_makes_a_folder
      "unknown config key 'arm_in_state' for MetaWorldConfig (valid: task, camera, camera_pos, image_size, "
      "crop_low, crop_high, n_points, use_color, fps, few_points, render_image, rgb_size, render_depth, hide_sites, "
      "max_episode_steps)"),
-    (["collect", "--task", "adroit-hammer", "--set", "arm_in_state=yes"], "arm_in_state must be true or false, got 'yes'"),
+    (["collect", "--task", "adroit-hammer", "--set", "arm_in_state=yes"],
+     "arm_in_state must be true or false, got 'yes'"),
     (["serve", "CHECKPOINT", "--max-batch", "0"], "max_batch must be >= 1, got 0"),
     (["serve", "CHECKPOINT", "--port", "70000"], "port must be in [0, 65535], got 70000"),
 ])

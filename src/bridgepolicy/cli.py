@@ -120,7 +120,8 @@ def _collect(args: argparse.Namespace) -> int:
 
     if args.image_size and not args.save_image:
         raise ValueError("--image-size sets the size of the stored RGB frames: add --save-image to store them")
-    fields = {**parse_assignments(args.set), "n_points": args.n_points, **({"camera": args.camera} if args.camera else {}),
+    fields = {**parse_assignments(args.set), "n_points": args.n_points,
+              **({"camera": args.camera} if args.camera else {}),
               **({"rgb_size": tuple(args.image_size)} if args.image_size else {})}
     env = registry.config_from_dict({"task": args.task, **fields})
     config = CollectConfig(

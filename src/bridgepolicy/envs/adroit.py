@@ -12,9 +12,9 @@ docs/adroit.md; in short:
     robot state; the arm's joints are not in it (the cloud shows where the hand is). ``arm_in_state=True``
     puts the arm's joints before them (door 4, hammer 2, pen none: every actuated joint, in the action's
     order), a departure from DP3 for experts that, like the planner here, act on the arm's exact position;
-  * action: the task's own, in [-1, 1] (door 28, hammer 26, pen 24 actuators: absolute joint targets),
-    held for 2 simulator steps (DP3's action repeat); an episode is 100 such steps (the pen's 50): D4RL's
-    horizons of 200 and 100 simulator steps.
+  * action: the task's own, in [-1, 1] (door 28, hammer 26, pen 24 position servos; docs/adroit.md says
+    how they map to angles), held for 2 simulator steps (DP3's action repeat); an episode is 100 such
+    steps (the pen's 50): D4RL's horizons of 200 and 100 simulator steps.
 
 Success follows DP3's Adroit evaluation: the goal holds at the episode's last step (the door open past
 1.35 rad, the nail in, the pen within 0.95 cosine of the target and near its place), so an episode runs to
