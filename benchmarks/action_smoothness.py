@@ -69,6 +69,19 @@ def probe_planner(task: str, seeds: list[int], overrides: dict) -> None:
         env.close()
 
 
+class _Replay:
+    """An expert that sends given actions in order: ``expert_success`` then runs them open-loop."""
+
+    def __init__(self, actions: np.ndarray):
+        self.actions = actions
+
+    def reset(self, env, seed: int) -> None:
+        self._next = iter(np.clip(self.actions, -1.0, 1.0).astype(np.float32))
+
+    def act(self, env) -> np.ndarray:
+        return next(self._next)
+
+
 def replay_smoothed(task: str, seeds: list[int], sigmas: list[float]) -> None:
     from scipy.ndimage import gaussian_filter1d
 
@@ -80,13 +93,7 @@ def replay_smoothed(task: str, seeds: list[int], sigmas: list[float]) -> None:
     expert = registry.expert_policy(task)
 
     def succeeds(seed: int, actions: np.ndarray) -> bool:
-        env.reset(seed=seed)
-        first = None
-        for t, a in enumerate(np.clip(actions, -1.0, 1.0).astype(np.float32)):
-            _, _, _, _, info = env.step(a, observe=False)
-            if info["success"] and first is None:
-                first = t + 1
-        return registry.episode_succeeded(env.config, first, info["success"])
+        return expert_success(env, seed, _Replay(actions))["success"]
 
     word = {True: "success", False: "failure"}
     try:

@@ -66,6 +66,14 @@ def _windows(policy, demos, episodes=None) -> WindowDataset:
                          keys=policy.observation_keys, episodes=episodes)
 
 
+def _encoded(policy, windows: WindowDataset, indices: np.ndarray):
+    """(demonstrated chunks normalised, observations as the policy takes them, their condition) of windows."""
+    b = windows.batch(indices)
+    action = policy.normalizer.normalize("action", b.pop(ACTION))
+    obs = policy._prepare_obs(b, stacked=True)
+    return action, obs, policy.encode(obs)
+
+
 def fit_error(run: Path, dataset: str | None, seed: int, batch: int = 256,
               channels: list[str] = ()) -> dict[str, float | str]:
     policy, demos = _load(run, dataset)
@@ -76,10 +84,7 @@ def fit_error(run: Path, dataset: str | None, seed: int, batch: int = 256,
     pred, true, ae, z_err, z_act = [], [], [], [], []
     with torch.inference_mode():
         for start in range(0, len(windows), batch):
-            b = windows.batch(np.arange(start, min(start + batch, len(windows))))
-            action = policy.normalizer.normalize("action", b.pop(ACTION))
-            obs = policy._prepare_obs(b, stacked=True)
-            cond = policy.encode(obs)
+            action, obs, cond = _encoded(policy, windows, np.arange(start, min(start + batch, len(windows))))
             true.append(action)
             if policy.name != "vita":
                 pred.append(policy.generate(cond, obs, generator))
@@ -126,12 +131,9 @@ def plot_channels(run: Path, dataset: str | None, chans: list[int], out: Path, s
     k = c.n_obs_steps - 1  # the first executed action of each window's chunk
     for col, e in enumerate(episodes):
         windows = _windows(policy, demos, episodes=[e])
-        b = windows.batch(np.arange(len(windows)))
         generator = torch.Generator().manual_seed(seed)
         with torch.inference_mode():
-            true = policy.normalizer.normalize("action", b.pop(ACTION))
-            obs = policy._prepare_obs(b, stacked=True)
-            cond = policy.encode(obs)
+            true, obs, cond = _encoded(policy, windows, np.arange(len(windows)))
             preds = [policy.generate(cond, obs, generator) for _ in range(samples)]
         for r, ch in enumerate(chans):
             ax = axes[r, col]

@@ -488,8 +488,8 @@ def check_configs(suite: Suite, todo: list[Cell]) -> list["TrainConfig"]:
     for cell in todo:
         try:
             cell_data(suite, cell)
-            if cell_env(cell):
-                registry.config_from_dict({**cell_env(cell), "task": cell.task})
+            if env := cell_env(cell):
+                registry.config_from_dict({**env, "task": cell.task})
             if cell.eval_only:
                 eval_values(cell)
             configs.append(cell_config(suite, cell))
