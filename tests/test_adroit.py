@@ -1,4 +1,5 @@
-"""Adroit with point clouds, the registry of task suites, the planner expert, and a smoke-size run on a hand."""
+"""Adroit with point clouds, the registry of task suites, the experts (the door's script, the planner), and a
+smoke-size run on a hand."""
 
 import numpy as np
 import pytest
@@ -8,6 +9,7 @@ from bridgepolicy.data.dataset import load_dataset
 from bridgepolicy.envs import registry
 from bridgepolicy.envs.adroit import HAND_JOINTS, TASKS, AdroitConfig, make_env
 from bridgepolicy.envs.adroit_expert import SETTINGS, PlannerExpert
+from bridgepolicy.envs.adroit_scripted import DoorSettings, ScriptedDoor
 from bridgepolicy import pointcloud as pcl
 
 # The object each task is about: the door (its latch and handle are bodies under it), the hammer, the pen.
@@ -164,18 +166,49 @@ def test_a_smoothing_planner_moves_each_action_at_most_its_filter_allows():
     assert steps.max() > 0.1  # it does move
 
 
-def test_a_planner_opens_the_door_and_collect_keeps_it_with_its_provenance(tmp_path):
-    """The default planner on one seeded door episode (about 40 s): the door is open at the end, and
-    collect writes the episode with where its expert came from."""
+def test_the_scripted_door_opens_the_door_and_collect_keeps_it_with_its_provenance(tmp_path):
+    """The door's default expert on one seeded episode: the door is open at the end, and collect writes the
+    episode with where its expert came from."""
     out = tmp_path / "door.zarr"
     cfg = CollectConfig(episodes=1, seed=0, max_attempts=1, env=AdroitConfig(task="adroit-door", n_points=64))
     _, report = collect(cfg, out, progress=False)
     assert report.kept_seeds == [0] and report.episode_lengths == [100]  # the episode runs to its end
     demos = load_dataset(out)
     assert demos.data["action"].shape == (100, 28) and demos.data["state"].shape == (100, 24)
-    assert demos.attrs["simulator"] == "adroit" and "planner" in demos.attrs["source"]
-    assert demos.attrs["expert"]["smoothing"] == SETTINGS["adroit-door"].smoothing == 0.7
+    assert demos.attrs["simulator"] == "adroit" and "scripted controller" in demos.attrs["source"]
+    assert demos.attrs["expert"]["expert"] == "ScriptedDoor"
+    assert demos.attrs["expert"]["latch_open"] == DoorSettings().latch_open == 1.35
     assert demos.attrs["env"]["task"] == "adroit-door" and "gymnasium-robotics" in demos.attrs["versions"]
+
+
+def test_the_scripted_door_goes_through_its_phases_smoothly_and_needs_a_reset_first():
+    """Seeds 0-2: approach, press, hook, pull and release in that order, the latch undone before the hook
+    and the door past 1.35 rad at the end; the arm's actions change by at most 0.43 from one action to the
+    next (measured: 0.39 to 0.43; the fingers jump once, when they let go)."""
+    env = make_env("adroit-door", n_points=64)
+    try:
+        with pytest.raises(RuntimeError, match="reset"):
+            ScriptedDoor().act(env)
+        for seed in range(3):
+            expert, seen, actions = ScriptedDoor(), [], []
+            env.reset(seed=seed)
+            expert.reset(env, seed)
+            m, d = env.sim.model, env.sim.data
+            latch_at_hook = None
+            for _ in range(100):
+                actions.append(expert.act(env))
+                if not seen or seen[-1] != expert.phase:
+                    seen.append(expert.phase)
+                    if expert.phase == "hook":
+                        latch_at_hook = d.qpos[m.jnt_qposadr[m.joint("latch").id]]
+                env.step(actions[-1], observe=False)
+            assert seen == list(ScriptedDoor.PHASES)
+            assert latch_at_hook > 1.35
+            assert d.qpos[m.jnt_qposadr[m.joint("door_hinge").id]] > 1.35
+            arm = np.abs(np.diff(np.array(actions)[:, :4], axis=0))
+            assert arm.max() <= 0.45 and np.isfinite(actions).all()
+    finally:
+        env.close()
 
 
 def test_a_policy_trains_on_hand_demonstrations_and_is_evaluated_on_the_hand(tmp_path):

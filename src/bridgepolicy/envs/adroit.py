@@ -195,7 +195,8 @@ def make_env(task: str = "adroit-door", **overrides: Any) -> AdroitPointCloudEnv
 # -- the registry's interface (envs.registry) --------------------------------------------------------
 Config, Env = AdroitConfig, AdroitPointCloudEnv
 TASK_NAMES = tuple(TASKS)
-EXPERT_SOURCE = "bridgepolicy's Adroit planner (sampling MPC on the simulator, envs/adroit_expert.py)"
+EXPERT_SOURCE = ("bridgepolicy's Adroit experts (the door: a scripted controller, envs/adroit_scripted.py; the hammer and "
+                 "the pen: a sampling planner on the simulator, envs/adroit_expert.py)")
 
 
 def action_dim(task: str) -> int:
@@ -212,6 +213,12 @@ def task_group(task: str) -> str:
 
 
 def expert_policy(task: str):
+    """The door's scripted controller; the hammer's and the pen's sampling planners."""
+    task = resolve_task(task)
+    if task == "adroit-door":
+        from bridgepolicy.envs.adroit_scripted import ScriptedDoor
+
+        return ScriptedDoor()
     from bridgepolicy.envs.adroit_expert import PlannerExpert
 
-    return PlannerExpert(resolve_task(task))
+    return PlannerExpert(task)

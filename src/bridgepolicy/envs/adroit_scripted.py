@@ -1,0 +1,226 @@
+"""A scripted expert for Adroit's door: the hand's edge presses the lever down, the curled fingers hook it,
+the arm pulls the door along its arc and lets it swing the rest of the way.
+
+Like MetaWorld's scripted policies it reads the simulator's state (the latch's and hinge's angles, where the
+lever and the hinge are) and moves the hand by feedback on it, so each action follows from the state the
+policy will see, smoothly. Its pieces:
+
+  * ``ArmServo`` places a point of the palm by inverse kinematics on the arm's joints (damped least squares
+    on a kinematics-only copy of the model) and turns joint targets into actions. The arm's actuators are
+    position servos that apply ``500 x ctrl - 200 x q``: the control that holds a joint at ``q*`` against
+    gravity is ``(200 q* + bias) / 500``, to which it adds a stiffer and damped feedback on the error
+    (gains ``kp``, ``kd``) so that the 5 kg arm follows in a few actions instead of sagging and swinging.
+    The wrist's servos (``10 x ctrl - 10 x q``) get the same gravity term.
+  * ``ScriptedDoor`` moves a target for the palm along the task's phases, at most ``speed`` metres an
+    action:
+      1. approach: roll the forearm a quarter turn (palm facing the latch, little finger down), fingers
+         curled into a hook, and bring the hand above the lever, ``reach`` from its axis;
+      2. press: push the hand's lower edge down along the lever's arc, aiming ``lead`` radians past the
+         latch's angle, until the latch is past ``latch_open`` (the door is free from about 1.3 rad);
+      3. hook: put the palm against the side of the (now vertical) lever with the fingers behind it;
+      4. pull: move the hooked point along the door's arc (its tangent at the lever), ``lead_pull`` metres
+         ahead, until the door is past ``release`` radians;
+      5. release: open the fingers and back the palm away from the lever; the door swings on (the arm
+         cannot reach the lever at 1.35 rad, the success angle).
+
+Measured over seeded episodes: docs/adroit.md, "Experts made here".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+ARM = ("ARTz", "ARRx", "ARRy", "ARRz")
+POSITION_JOINTS = ("ARTz", "ARRx", "ARRy")  # slide forward, pitch, yaw: they place the palm; ARRz rolls it
+
+
+class ArmServo:
+    """Inverse kinematics for a point of the palm, and the actions that hold the arm's joint targets."""
+
+    def __init__(self, env, kp: float, kd: float):
+        import mujoco
+
+        m = env.sim.model
+        self.model, self.kp, self.kd = m, kp, kd
+        self.names = [m.actuator(i).name.removeprefix("A_") for i in range(m.nu)]
+        joints = {n: m.joint(n).id for n in self.names}
+        self.qadr = {n: int(m.jnt_qposadr[j]) for n, j in joints.items()}
+        self.dadr = {n: int(m.jnt_dofadr[j]) for n, j in joints.items()}
+        self.range = {n: m.jnt_range[j].copy() for n, j in joints.items()}
+        self.palm = m.body("palm").id
+        # the palm's largest collision box: its centre is the palm's centre, the point the script places
+        boxes = [g for g in range(m.ngeom) if m.geom_bodyid[g] == self.palm and m.geom_contype[g]]
+        self.palm_geom = max(boxes, key=lambda g: float(np.prod(m.geom_size[g])))
+        self._kin = mujoco.MjData(m)
+        self._jac = np.zeros((3, m.nv))
+
+    def palm_centre(self, d) -> np.ndarray:
+        return d.geom_xpos[self.palm_geom].copy()
+
+    def palm_point(self, d, offset: np.ndarray) -> np.ndarray:
+        """A point fixed in the palm's frame (``offset`` from the palm body's origin), in the world."""
+        return d.xpos[self.palm] + d.xmat[self.palm].reshape(3, 3) @ offset
+
+    def offset_of(self, d, point: np.ndarray) -> np.ndarray:
+        """The palm-frame offset of a world point, for ``palm_point``."""
+        return d.xmat[self.palm].reshape(3, 3).T @ (point - d.xpos[self.palm])
+
+    def solve(self, d, target: np.ndarray, fixed: dict[str, float], offset: np.ndarray | None = None,
+              iterations: int = 20) -> dict[str, float]:
+        """Targets for the position joints that put the palm's centre (or the ``offset`` point) at
+        ``target``, with the ``fixed`` joints at their given values; joints stop at their limits."""
+        import mujoco
+
+        m, k = self.model, self._kin
+        k.qpos[:] = d.qpos
+        for n, v in fixed.items():
+            k.qpos[self.qadr[n]] = v
+        cols = [self.dadr[n] for n in POSITION_JOINTS]
+        for _ in range(iterations):
+            mujoco.mj_kinematics(m, k)
+            mujoco.mj_comPos(m, k)
+            x = self.palm_centre(k) if offset is None else self.palm_point(k, offset)
+            error = target - x
+            if np.linalg.norm(error) < 1e-4:
+                break
+            mujoco.mj_jac(m, k, self._jac, None, x, self.palm)
+            J = self._jac[:, cols]
+            step = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(3), error)
+            for n, dq in zip(POSITION_JOINTS, step):
+                k.qpos[self.qadr[n]] = np.clip(k.qpos[self.qadr[n]] + dq, *self.range[n])
+        return {**{n: float(k.qpos[self.qadr[n]]) for n in POSITION_JOINTS}, **fixed}
+
+    def action(self, env, targets: dict[str, float], fingers: dict[str, float]) -> np.ndarray:
+        """The action in [-1, 1] that drives the arm and wrist to ``targets`` and the other actuators to the
+        joint angles in ``fingers`` (every actuator not named there stays at the middle of its range)."""
+        sim, d = env.sim, env.sim.data
+        ctrl = np.array(sim.act_mean, dtype=np.float64)
+        for n, q in targets.items():
+            i, dof = self.names.index(n), self.dadr[n]
+            if n in ARM:  # 500 ctrl - 200 q; the roll is light, its own servo is enough
+                feedback = 0.0 if n == "ARRz" else self.kp * (q - d.qpos[self.qadr[n]]) - self.kd * d.qvel[dof]
+                ctrl[i] = (200.0 * q + d.qfrc_bias[dof] + feedback) / 500.0
+            else:  # the wrist: 10 ctrl - 10 q
+                ctrl[i] = q + d.qfrc_bias[dof] / 10.0
+        for n, q in fingers.items():
+            ctrl[self.names.index(n)] = q
+        return np.clip((ctrl - sim.act_mean) / sim.act_rng, -1.0, 1.0).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class DoorSettings:
+    speed: float = 0.03  # m an action, the most the palm's target moves
+    roll: float = 1.57  # rad, the forearm's roll: palm towards the latch, little finger down
+    roll_rate: float = 0.15  # rad an action while approaching
+    curl: tuple[float, float, float] = (1.2, 0.9, 0.5)  # rad, the four fingers' J2, J1, J0: a hook
+    reach: float = 0.16  # m from the latch's axis along the lever, where the hand presses
+    above: float = 0.05  # m the hand's edge comes down from above the lever
+    edge: float = 0.07  # m from the palm's centre down to its lower edge plus the lever's radius
+    depth: float = 0.04  # m the target goes below the lever's top while pressing (the push)
+    in_front: float = 0.02  # m the palm's centre stays in front of the lever (towards the arm)
+    lead: float = 0.7  # rad past the latch's angle the press aims
+    latch_open: float = 1.35  # rad: the latch is undone past this
+    side: float = 0.031  # m from the lever's axis to the palm's centre when hooked (palm face on the lever)
+    hook_below: float = 0.12  # m below the latch's axis where the hand hooks the lever and pulls
+    hook_steps: int = 10  # actions at most to settle the hook
+    lead_pull: float = 0.5  # m ahead along the door's arc that the pull aims
+    release: float = 1.0  # rad of the door at which the hand lets go
+    back_off: float = 0.15  # m the palm backs away from the lever after letting go
+    kp: float = 1000.0  # extra stiffness of the arm's servos (N/m, N m/rad), on top of the model's 200
+    kd: float = 40.0  # damping added to the arm's servos (N s/m, N m s/rad), on top of the model's 20
+    released_gains: tuple[float, float] = (1000.0, 20.0)  # (kp, kd) once the door is let go: less damping,
+    # which at the action rate makes the free arm chatter
+
+    def describe(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class ScriptedDoor:
+    """The door's scripted expert; ``reset(env, seed)`` before each episode (the seed is unused: the
+    script is deterministic, the episode's randomness is the door's position)."""
+
+    PHASES = ("approach", "press", "hook", "pull", "release")
+
+    def __init__(self, settings: DoorSettings | None = None):
+        self.settings = settings or DoorSettings()
+        self.phase = "approach"
+        self.servo: ArmServo | None = None
+
+    def describe(self) -> dict:
+        return {"expert": "ScriptedDoor", "task": "adroit-door", **self.settings.describe()}
+
+    def reset(self, env, seed: int) -> None:
+        m = env.sim.model
+        s = self.settings
+        self.servo = ArmServo(env, s.kp, s.kd)
+        self._latch = m.joint("latch").id
+        self._hinge = m.joint("door_hinge").id
+        handle = env.sim.data.site_xpos[m.site("S_handle").id]
+        levers = [g for g in range(m.ngeom) if m.geom_bodyid[g] == m.body("latch").id and m.geom_type[g] == 3]
+        self._lever = min(levers, key=lambda g: float(np.linalg.norm(env.sim.data.geom_xpos[g] - handle)))
+        self.phase, self._t, self._since = "approach", 0, 0
+        self._roll = 0.0
+        self._target: np.ndarray | None = None
+        self._hook = self._away = None
+        self._fingers = [n for n in self.servo.names if n[-2:] in ("J2", "J1", "J0") and n[:2] not in ("TH", "WR")]
+
+    def _angle(self, d, joint: int) -> float:
+        return float(d.qpos[self.servo.model.jnt_qposadr[joint]])
+
+    def act(self, env) -> np.ndarray:
+        if self.servo is None:
+            raise RuntimeError("ScriptedDoor.reset(env, seed) must come before act(env)")
+        s, d = self.settings, env.sim.data
+        axis = d.xanchor[self._latch].copy()  # the latch's axis (world y), at the lever's root
+        lever_y = float(d.geom_xpos[self._lever][1])
+        latch, hinge = self._angle(d, self._latch), self._angle(d, self._hinge)
+        palm = self.servo.palm_centre(d)
+        if self._target is None:
+            self._target = palm.copy()
+        curl = s.curl
+        if self.phase == "approach":
+            goal = self._on_lever(axis, lever_y, latch, s.above)
+            self._roll = min(s.roll, self._roll + s.roll_rate)
+            if np.linalg.norm(palm - goal) < 0.02 and self._roll >= s.roll:
+                self.phase = "press"
+        if self.phase == "press":
+            goal = self._on_lever(axis, lever_y, min(latch + s.lead, s.latch_open + 0.1), -s.depth)
+            if latch > s.latch_open:
+                self.phase, self._since = "hook", self._t
+        if self.phase == "hook":
+            lever_x = axis[0] + 0.1 * np.cos(latch)  # the lever's middle, hanging below its axis
+            goal = np.array([lever_x + s.side, lever_y - s.in_front, axis[2] - s.hook_below])
+            if np.linalg.norm(palm - goal) < 0.015 or self._t - self._since > s.hook_steps:
+                self.phase = "pull"
+                self._hook = self.servo.offset_of(d, np.array([lever_x, lever_y, palm[2]]))
+        if self.phase == "pull":
+            here = self.servo.palm_point(d, self._hook)
+            radius = d.geom_xpos[self._lever] - d.xanchor[self._hinge]
+            tangent = np.array([-radius[1], radius[0], 0.0]) / np.linalg.norm(radius[:2])
+            goal = here + s.lead_pull * tangent
+            goal[2] = axis[2] - s.hook_below
+            if hinge > s.release:
+                self.phase = "release"
+                away = palm - d.geom_xpos[self._lever]
+                away[2] = 0.0
+                self._away = palm + s.back_off * away / np.linalg.norm(away)
+        if self.phase == "release":
+            curl, goal = (0.0, 0.0, 0.0), self._away
+            self.servo.kp, self.servo.kd = s.released_gains
+        step = goal - self._target
+        self._target = self._target + step * min(1.0, s.speed / max(float(np.linalg.norm(step)), 1e-9))
+        fixed = {"ARRz": self._roll, "WRJ1": 0.0, "WRJ0": 0.0}
+        offset = self._hook if self.phase == "pull" else None
+        targets = self.servo.solve(d, self._target, fixed, offset)
+        self._t += 1
+        return self.servo.action(env, targets, {n: curl[("J2", "J1", "J0").index(n[-2:])] for n in self._fingers})
+
+    def _on_lever(self, axis: np.ndarray, lever_y: float, angle: float, height: float) -> np.ndarray:
+        """The palm's centre with its lower edge ``height`` above the lever turned to ``angle``, ``reach``
+        from the axis."""
+        s = self.settings
+        return np.array([axis[0] + s.reach * np.cos(angle), lever_y - s.in_front,
+                         axis[2] - s.reach * np.sin(angle) + s.edge + height])
