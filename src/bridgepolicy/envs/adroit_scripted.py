@@ -33,19 +33,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
-ARM = ("ARTz", "ARRx", "ARRy", "ARRz")
-POSITION_JOINTS = ("ARTz", "ARRx", "ARRy")  # slide forward, pitch, yaw: they place the palm; ARRz rolls it
+DOOR_POSITION_JOINTS = ("ARTz", "ARRx", "ARRy")  # slide forward, pitch, yaw: they place the palm; ARRz rolls it
 
 
 class ArmServo:
     """Inverse kinematics for a point of the palm, and the actions that hold the arm's joint targets."""
 
-    def __init__(self, env, kp: float, kd: float):
+    def __init__(self, env, kp: float, kd: float, free: tuple[str, ...] = DOOR_POSITION_JOINTS,
+                 stiffened: tuple[str, ...] = DOOR_POSITION_JOINTS):
         import mujoco
 
         m = env.sim.model
         self.model, self.kp, self.kd = m, kp, kd
+        self.free, self.stiffened = free, stiffened  # the joints IK moves; those that get kp and kd
         self.names = [m.actuator(i).name.removeprefix("A_") for i in range(m.nu)]
+        # each actuator is a position servo: gain x ctrl - stiffness x q (the arm's 500 and 200)
+        self.gain = {n: float(m.actuator_gainprm[i, 0]) for i, n in enumerate(self.names)}
+        self.stiffness = {n: -float(m.actuator_biasprm[i, 1]) for i, n in enumerate(self.names)}
         joints = {n: m.joint(n).id for n in self.names}
         self.qadr = {n: int(m.jnt_qposadr[j]) for n, j in joints.items()}
         self.dadr = {n: int(m.jnt_dofadr[j]) for n, j in joints.items()}
@@ -70,15 +74,15 @@ class ArmServo:
 
     def solve(self, d, target: np.ndarray, fixed: dict[str, float], offset: np.ndarray | None = None,
               iterations: int = 20) -> dict[str, float]:
-        """Targets for the position joints that put the palm's centre (or the ``offset`` point) at
-        ``target``, with the ``fixed`` joints at their given values; joints stop at their limits."""
+        """Targets for the ``free`` joints that put the palm's centre (or the ``offset`` point) at ``target``,
+        with the ``fixed`` joints at their given values; joints stop at their limits."""
         import mujoco
 
         m, k = self.model, self._kin
         k.qpos[:] = d.qpos
         for n, v in fixed.items():
             k.qpos[self.qadr[n]] = v
-        cols = [self.dadr[n] for n in POSITION_JOINTS]
+        cols = [self.dadr[n] for n in self.free]
         for _ in range(iterations):
             mujoco.mj_kinematics(m, k)
             mujoco.mj_comPos(m, k)
@@ -89,22 +93,22 @@ class ArmServo:
             mujoco.mj_jac(m, k, self._jac, None, x, self.palm)
             J = self._jac[:, cols]
             step = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(3), error)
-            for n, dq in zip(POSITION_JOINTS, step):
+            for n, dq in zip(self.free, step):
                 k.qpos[self.qadr[n]] = np.clip(k.qpos[self.qadr[n]] + dq, *self.range[n])
-        return {**{n: float(k.qpos[self.qadr[n]]) for n in POSITION_JOINTS}, **fixed}
+        return {**{n: float(k.qpos[self.qadr[n]]) for n in self.free}, **fixed}
 
     def action(self, env, targets: dict[str, float], fingers: dict[str, float]) -> np.ndarray:
-        """The action in [-1, 1] that drives the arm and wrist to ``targets`` and the other actuators to the
-        joint angles in ``fingers`` (every actuator not named there stays at the middle of its range)."""
+        """The action in [-1, 1] that holds the joints in ``targets`` there against gravity (the stiffened ones
+        with the extra feedback) and sends the actuators in ``fingers`` to those angles as they are (every
+        actuator named in neither stays at the middle of its range)."""
         sim, d = env.sim, env.sim.data
         ctrl = np.array(sim.act_mean, dtype=np.float64)
         for n, q in targets.items():
             i, dof = self.names.index(n), self.dadr[n]
-            if n in ARM:  # 500 ctrl - 200 q; the roll is light, its own servo is enough
-                feedback = 0.0 if n == "ARRz" else self.kp * (q - d.qpos[self.qadr[n]]) - self.kd * d.qvel[dof]
-                ctrl[i] = (200.0 * q + d.qfrc_bias[dof] + feedback) / 500.0
-            else:  # the wrist: 10 ctrl - 10 q
-                ctrl[i] = q + d.qfrc_bias[dof] / 10.0
+            push = d.qfrc_bias[dof]
+            if n in self.stiffened:
+                push += self.kp * (q - d.qpos[self.qadr[n]]) - self.kd * d.qvel[dof]
+            ctrl[i] = (self.stiffness[n] * q + push) / self.gain[n]  # gain x ctrl - stiffness x q = push at q
         for n, q in fingers.items():
             ctrl[self.names.index(n)] = q
         return np.clip((ctrl - sim.act_mean) / sim.act_rng, -1.0, 1.0).astype(np.float32)
