@@ -135,8 +135,8 @@ class DoorSettings:
     back_off: float = 0.15  # m the palm backs away from the lever after letting go
     kp: float = 1000.0  # extra stiffness of the arm's servos (N/m, N m/rad), on top of the model's 200
     kd: float = 40.0  # damping added to the arm's servos (N s/m, N m s/rad), on top of the model's 20
-    released_gains: tuple[float, float] = (1000.0, 20.0)  # (kp, kd) once the door is let go: less damping,
-    # which at the action rate makes the free arm chatter
+    released_gains: tuple[float, float] = (1000.0, 20.0)  # (kp, kd) once the door is let go: kd 40, applied
+    # at the action rate, makes the free arm chatter
 
     def describe(self) -> dict:
         return dataclasses.asdict(self)
@@ -165,6 +165,7 @@ class ScriptedDoor:
         handle = env.sim.data.site_xpos[m.site("S_handle").id]
         levers = [g for g in range(m.ngeom) if m.geom_bodyid[g] == m.body("latch").id and m.geom_type[g] == 3]
         self._lever = min(levers, key=lambda g: float(np.linalg.norm(env.sim.data.geom_xpos[g] - handle)))
+        self._half_lever = float(m.geom_size[self._lever][1])  # a capsule's half-length (0.1 m)
         self.phase, self._t, self._since = "approach", 0, 0
         self._roll = 0.0
         self._target: np.ndarray | None = None
@@ -195,7 +196,8 @@ class ScriptedDoor:
             if latch > s.latch_open:
                 self.phase, self._since = "hook", self._t
         if self.phase == "hook":
-            lever_x = axis[0] + 0.1 * np.cos(latch)  # the lever's middle, hanging below its axis
+            # the lever's middle (half its length from the axis), hanging below the axis
+            lever_x = axis[0] + self._half_lever * np.cos(latch)
             goal = np.array([lever_x + s.side, lever_y - s.in_front, axis[2] - s.hook_below])
             if np.linalg.norm(palm - goal) < 0.015 or self._t - self._since > s.hook_steps:
                 self.phase = "pull"
