@@ -204,7 +204,9 @@ def test_the_scripted_door_goes_through_its_phases_smoothly_and_needs_a_reset_fi
                 env.step(actions[-1], observe=False)
             assert seen == list(ScriptedDoor.PHASES)
             assert latch_at_hook > 1.35
-            assert d.qpos[m.jnt_qposadr[m.joint("door_hinge").id]] > 1.35
+            measures = env.goal_measures()  # what the evaluator records of an episode
+            assert measures["hinge"] == d.qpos[m.jnt_qposadr[m.joint("door_hinge").id]] > 1.35
+            assert measures["latch"] > 1.35
             arm = np.abs(np.diff(np.array(actions)[:, :4], axis=0))
             assert arm.max() <= 0.45 and np.isfinite(actions).all()
     finally:
@@ -234,5 +236,9 @@ def test_a_policy_trains_on_hand_demonstrations_and_is_evaluated_on_the_hand(tmp
     assert ev["task"] == "adroit-pen" and ev["episodes"] == 2
     assert ev["success_rate"] == sum(r["success"] for r in ev["per_episode"]) / 2
     assert [r["seed"] for r in ev["per_episode"]] == [100_000, 100_001]
+    for r in ev["per_episode"]:  # how far each episode got: the pen's cosine to the target, best and last
+        assert -1.0 <= r["measures"]["cosine"]["final"] <= r["measures"]["cosine"]["best"] <= 1.0
+    assert ev["measures"]["cosine"]["best"] == round(np.mean([r["measures"]["cosine"]["best"]
+                                                              for r in ev["per_episode"]]), 4)
     policy = load_trained(tmp_path / "run")
     assert policy.config.action_dim == 24 and policy.config.state_dim == 24

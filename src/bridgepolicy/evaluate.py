@@ -98,6 +98,7 @@ def evaluate(
             active = envs[: len(ids)]
             obs = [env.reset(seed=seed + k)[0] for env, k in zip(active, ids)]
             done = [False] * len(ids)
+            measures: list[dict[str, dict[str, float]]] = [{} for _ in ids]  # name -> best and final
             success_at: list[int | None] = [None] * len(ids)
             final_success = [False] * len(ids)
             policy.reset()
@@ -122,6 +123,10 @@ def evaluate(
                         continue  # finished episodes keep their last observation in the batch
                     frame, _, _, truncated, info = env.step(actions[j], observe=observe)
                     obs[j] = frame if frame is not None else obs[j]
+                    if hasattr(env, "goal_measures"):
+                        for name, value in env.goal_measures().items():
+                            kept = measures[j].setdefault(name, {"best": value})
+                            kept["best"], kept["final"] = max(kept["best"], value), value
                     if info["success"] and success_at[j] is None:
                         success_at[j] = t + 1
                     final_success[j] = info["success"]
@@ -133,7 +138,8 @@ def evaluate(
             for j, k in enumerate(ids):
                 ok = registry.episode_succeeded(env_config, success_at[j], final_success[j])
                 results.append({"episode": k, "seed": seed + k, "success": ok,
-                                "steps": success_at[j] if success_at[j] is not None else env_config.max_episode_steps})
+                                "steps": success_at[j] if success_at[j] is not None else env_config.max_episode_steps,
+                                **({"measures": rounded(measures[j])} if measures[j] else {})})
     finally:
         bar.close()
         for env in envs:
@@ -149,6 +155,7 @@ def evaluate(
         "mean_steps_to_success": float(np.mean(steps_ok)) if steps_ok else None,
         "seeds": [seed, seed + episodes - 1],
         "seconds": round(time.perf_counter() - t0, 1),
+        **({"measures": mean_measures(results)} if any("measures" in r for r in results) else {}),
         "per_episode": results,
     }
     if out is not None:
@@ -158,6 +165,19 @@ def evaluate(
         for k, images in frames.items():
             write_gif(images, out / f"rollout_{k:02d}.gif")
     return summary
+
+
+def rounded(measures: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
+    return {name: {k: round(float(v), 4) for k, v in kept.items()} for name, kept in measures.items()}
+
+
+def mean_measures(results: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Each goal measure's best and final value, averaged over the episodes (the environment's
+    ``goal_measures``: how far the failures got, where success alone says nothing)."""
+    kept = [r["measures"] for r in results if "measures" in r]
+    names = sorted({name for m in kept for name in m})
+    return {name: {k: round(float(np.mean([m[name][k] for m in kept if name in m])), 4) for k in ("best", "final")}
+            for name in names}
 
 
 def write_gif(images: list[np.ndarray], path: Path, fps: int = 20) -> Path:

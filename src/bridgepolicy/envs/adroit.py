@@ -187,6 +187,25 @@ class AdroitPointCloudEnv(CameraCloud, gym.Env):
         """The centre of the palm (the S_grasp site), world frame."""
         return np.array(self.env.data.site_xpos[self._palm], dtype=np.float64)
 
+    def goal_measures(self) -> dict[str, float]:
+        """How far the task has got, each higher when closer to the goal: the door's latch and hinge angles
+        (rad; success at a hinge of 1.35), the nail's depth (m), the pen's cosine to the target orientation
+        (success at 0.95, near its place). The evaluator keeps each one's best and last value per episode."""
+        m, d = self.env.model, self.env.data
+
+        def joint(name: str) -> float:
+            return float(d.qpos[m.jnt_qposadr[m.joint(name).id]])
+
+        if self.config.task == "adroit-door":
+            return {"latch": joint("latch"), "hinge": joint("door_hinge")}
+        if self.config.task == "adroit-hammer":
+            return {"nail_depth": joint("nail_dir")}
+        def site(name: str) -> np.ndarray:
+            return d.site_xpos[m.site(name).id]
+
+        pen, target = site("object_top") - site("object_bottom"), site("target_top") - site("target_bottom")
+        return {"cosine": float(pen @ target / (np.linalg.norm(pen) * np.linalg.norm(target)))}
+
 
 def make_env(task: str = "adroit-door", **overrides: Any) -> AdroitPointCloudEnv:
     return AdroitPointCloudEnv(AdroitConfig(task=task, **overrides))
@@ -195,8 +214,8 @@ def make_env(task: str = "adroit-door", **overrides: Any) -> AdroitPointCloudEnv
 # -- the registry's interface (envs.registry) --------------------------------------------------------
 Config, Env = AdroitConfig, AdroitPointCloudEnv
 TASK_NAMES = tuple(TASKS)
-EXPERT_SOURCE = ("bridgepolicy's Adroit experts (the door: a scripted controller, envs/adroit_scripted.py; the hammer and "
-                 "the pen: a sampling planner on the simulator, envs/adroit_expert.py)")
+EXPERT_SOURCE = ("bridgepolicy's Adroit experts (the door: a scripted controller, envs/adroit_scripted.py; "
+                 "the hammer and the pen: a sampling planner on the simulator, envs/adroit_expert.py)")
 
 
 def action_dim(task: str) -> int:
