@@ -13,7 +13,10 @@ new simulator is one module (listed in ``SIMULATORS``) that defines:
     ``point_cloud`` and ``agent_pos``), with ``state_dim(config)`` and ``action_dim(task)`` for its shapes;
   * ``expert_policy(task) -> Expert``: ``reset(env, seed)`` before an episode, ``act(env) -> action``;
     ``EXPERT_SOURCE``: a line naming where the experts come from, stored with every dataset;
-  * ``task_group(task) -> str``: the group a report files the task under (MetaWorld's difficulty levels).
+  * ``task_group(task) -> str``: the group a report files the task under (MetaWorld's difficulty levels);
+  * optionally ``Env.goal_measures() -> dict[str, float]``: how far an episode has got, each number higher when
+    closer to the goal (Adroit's door: its latch's and hinge's angles); the evaluator records each one's best
+    and last value per episode.
 """
 
 from __future__ import annotations
