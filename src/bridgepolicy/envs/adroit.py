@@ -200,6 +200,7 @@ class AdroitPointCloudEnv(CameraCloud, gym.Env):
             return {"latch": joint("latch"), "hinge": joint("door_hinge")}
         if self.config.task == "adroit-hammer":
             return {"nail_depth": joint("nail_dir")}
+
         def site(name: str) -> np.ndarray:
             return d.site_xpos[m.site(name).id]
 
