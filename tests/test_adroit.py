@@ -183,8 +183,8 @@ def test_the_scripted_door_opens_the_door_and_collect_keeps_it_with_its_provenan
 
 def test_the_scripted_door_goes_through_its_phases_smoothly_and_needs_a_reset_first():
     """Seeds 0-2: approach, press, hook, pull and release in that order, the latch undone before the hook
-    and the door past 1.35 rad at the end; the arm's actions change by at most 0.43 from one action to the
-    next (measured: 0.39 to 0.43; the fingers jump once, when they let go)."""
+    and the door past 1.35 rad at the end; the arm's actions change by at most 0.45 from one action to the
+    next (measured: 0.39 to 0.43 over seeds 0-29; the fingers jump once, when they let go)."""
     env = make_env("adroit-door", n_points=64)
     try:
         with pytest.raises(RuntimeError, match="reset"):
