@@ -5,8 +5,8 @@ touches.
 
 Runs the task's expert from ``reset(seed)`` without rendering (seeded as ``collect`` seeds it) and prints, every
 ``--every`` actions, the palm's centre (S_grasp), the object's position (the hammer's or the pen's body, the
-door's handle site) with the task's own angles where it has them (the door's latch and hinge, the nail's
-depth), and the bodies that touch the object: a grasp shows as contacts, a throw as none while the object
+door's handle site) with the environment's goal measures (the door's latch and hinge, the nail's depth, the
+pen's cosine), and the bodies that touch the object: a grasp shows as contacts, a throw as none while the object
 rises.
 """
 
@@ -31,10 +31,6 @@ def trace(task: str, seed: int, actions: int, every: int) -> None:
         m, d = env.sim.model, env.sim.data
         door = task == "adroit-door"
         touched = {m.body("latch").id, m.body("door").id} if door else {m.body("Object").id}
-
-        def angle(joint: str) -> float:
-            return float(d.qpos[m.jnt_qposadr[m.joint(joint).id]])
-
         for t in range(actions):
             env.step(expert.act(env), observe=False)
             if t % every and t != actions - 1:
@@ -43,8 +39,7 @@ def trace(task: str, seed: int, actions: int, every: int) -> None:
             contacts = sorted({m.body(m.geom_bodyid[g]).name for c in d.contact[:d.ncon]
                                for g, other in ((c.geom1, c.geom2), (c.geom2, c.geom1))
                                if m.geom_bodyid[other] in touched and m.geom_bodyid[g] not in touched})
-            extra = (f"latch {angle('latch'):.2f} hinge {angle('door_hinge'):.2f}" if door
-                     else f"nail {angle('nail_dir'):.3f}" if task == "adroit-hammer" else "")
+            extra = " ".join(f"{name} {value:.3f}" for name, value in env.goal_measures().items())
             print(f"{t:3d} palm {np.round(d.site_xpos[m.site('S_grasp').id], 3)} object {np.round(obj, 3)} "
                   f"{extra} touching: {', '.join(contacts) or '-'}", flush=True)
     finally:

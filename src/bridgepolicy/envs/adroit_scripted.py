@@ -213,9 +213,9 @@ class ScriptedDoor:
                 away = palm - d.geom_xpos[self._lever]
                 away[2] = 0.0
                 self._away = palm + s.back_off * away / np.linalg.norm(away)
+                self.servo.kp, self.servo.kd = s.released_gains
         if self.phase == "release":
             curl, goal = (0.0, 0.0, 0.0), self._away
-            self.servo.kp, self.servo.kd = s.released_gains
         step = goal - self._target
         self._target = self._target + step * min(1.0, s.speed / max(float(np.linalg.norm(step)), 1e-9))
         fixed = {"ARRz": self._roll, "WRJ1": 0.0, "WRJ0": 0.0}
