@@ -1,5 +1,5 @@
-"""Adroit with point clouds, the registry of task suites, the experts (the door's script, the planner), and a
-smoke-size run on a hand."""
+"""Adroit with point clouds, the registry of task suites, the experts (the door's and the hammer's scripts, the
+planner), and a smoke-size run on a hand."""
 
 import numpy as np
 import pytest
@@ -9,7 +9,7 @@ from bridgepolicy.data.dataset import load_dataset
 from bridgepolicy.envs import registry
 from bridgepolicy.envs.adroit import HAND_JOINTS, TASKS, AdroitConfig, make_env
 from bridgepolicy.envs.adroit_expert import SETTINGS, PlannerExpert
-from bridgepolicy.envs.adroit_scripted import DoorSettings, ScriptedDoor
+from bridgepolicy.envs.adroit_scripted import DoorSettings, HammerSettings, ScriptedDoor, ScriptedHammer
 from bridgepolicy import pointcloud as pcl
 
 # The object each task is about: the door (its latch and handle are bodies under it), the hammer, the pen.
@@ -242,3 +242,49 @@ def test_a_policy_trains_on_hand_demonstrations_and_is_evaluated_on_the_hand(tmp
                                                               for r in ev["per_episode"]]), 4)
     policy = load_trained(tmp_path / "run")
     assert policy.config.action_dim == 24 and policy.config.state_dim == 24
+
+
+def test_the_scripted_hammer_drives_the_nail_and_collect_keeps_it_with_its_provenance(tmp_path):
+    """The hammer's default expert on one seeded episode: collect keeps it (the nail is in at the last step)
+    and writes where its expert came from."""
+    out = tmp_path / "hammer.zarr"
+    cfg = CollectConfig(episodes=1, seed=0, max_attempts=1, env=AdroitConfig(task="adroit-hammer", n_points=64))
+    _, report = collect(cfg, out, progress=False)
+    assert report.kept_seeds == [0] and report.episode_lengths == [100]
+    demos = load_dataset(out)
+    assert demos.data["action"].shape == (100, 26) and demos.data["state"].shape == (100, 24)
+    assert "scripted controllers" in demos.attrs["source"] and demos.attrs["expert"]["expert"] == "ScriptedHammer"
+    assert demos.attrs["expert"]["beyond"] == HammerSettings().beyond == 0.12
+
+
+def test_the_scripted_hammer_grasps_lifts_and_strikes_in_order_smoothly_and_needs_a_reset_first():
+    """Seeds 0 and 3 (the board high and low): reach, grasp, lift, aim and strike in that order; the hammer
+    is off the table when the aim starts and the nail is in at the end (the nail's slide stops at 0.082 m,
+    success is within 0.01 m of the goal); the arm's and wrist's actions change by at most 0.4 from one
+    action to the next (measured: 0.32 to 0.39 over seeds 0-9)."""
+    env = make_env("adroit-hammer", n_points=64)
+    try:
+        with pytest.raises(RuntimeError, match="reset"):
+            ScriptedHammer().act(env)
+        for seed in (0, 3):
+            expert, seen, actions = ScriptedHammer(), [], []
+            env.reset(seed=seed)
+            expert.reset(env, seed)
+            m, d = env.sim.model, env.sim.data
+            hammer_at_aim = None
+            for _ in range(100):
+                actions.append(expert.act(env))
+                if not seen or seen[-1] != expert.phase:
+                    seen.append(expert.phase)
+                    if expert.phase == "aim":
+                        hammer_at_aim = float(d.xpos[m.body("Object").id][2])
+                env.step(actions[-1], observe=False)
+            assert seen == list(ScriptedHammer.PHASES)
+            assert hammer_at_aim > 0.15  # lifted from 0.035 m, where it lies
+            assert env.goal_measures()["nail_depth"] > 0.081
+            nail, goal = d.site_xpos[m.site("S_target").id], d.site_xpos[m.site("nail_goal").id]
+            assert np.linalg.norm(nail - goal) < 0.01
+            arm = np.abs(np.diff(np.array(actions)[:, :4], axis=0))
+            assert arm.max() <= 0.4 and np.isfinite(actions).all()
+    finally:
+        env.close()

@@ -215,8 +215,8 @@ def make_env(task: str = "adroit-door", **overrides: Any) -> AdroitPointCloudEnv
 # -- the registry's interface (envs.registry) --------------------------------------------------------
 Config, Env = AdroitConfig, AdroitPointCloudEnv
 TASK_NAMES = tuple(TASKS)
-EXPERT_SOURCE = ("bridgepolicy's Adroit experts (the door: a scripted controller, envs/adroit_scripted.py; "
-                 "the hammer and the pen: a sampling planner on the simulator, envs/adroit_expert.py)")
+EXPERT_SOURCE = ("bridgepolicy's Adroit experts (the door and the hammer: scripted controllers, "
+                 "envs/adroit_scripted.py; the pen: a sampling planner on the simulator, envs/adroit_expert.py)")
 
 
 def action_dim(task: str) -> int:
@@ -233,12 +233,16 @@ def task_group(task: str) -> str:
 
 
 def expert_policy(task: str):
-    """The door's scripted controller; the hammer's and the pen's sampling planners."""
+    """The door's and the hammer's scripted controllers; the pen's sampling planner."""
     task = resolve_task(task)
     if task == "adroit-door":
         from bridgepolicy.envs.adroit_scripted import ScriptedDoor
 
         return ScriptedDoor()
+    if task == "adroit-hammer":
+        from bridgepolicy.envs.adroit_scripted import ScriptedHammer
+
+        return ScriptedHammer()
     from bridgepolicy.envs.adroit_expert import PlannerExpert
 
     return PlannerExpert(task)

@@ -1,16 +1,20 @@
-"""A scripted expert for Adroit's door: the hand's edge presses the lever down, the curled fingers hook it,
-the arm pulls the door along its arc and lets it swing the rest of the way.
+"""Scripted experts for Adroit's door and hammer.
 
-Like MetaWorld's scripted policies it reads the simulator's state (the latch's and hinge's angles, where the
-lever and the hinge are) and moves the hand by feedback on it, so each action follows from the state the
-policy will see, smoothly. Its pieces:
+The door: the hand's edge presses the lever down, the curled fingers hook it, the arm pulls the door along its
+arc and lets it swing the rest of the way. The hammer: the hand grasps the handle's far end, lifts the
+hammer and swings its head along the nail's line.
 
-  * ``ArmServo`` places a point of the palm by inverse kinematics on the arm's joints (damped least squares
-    on a kinematics-only copy of the model) and turns joint targets into actions. The arm's actuators are
-    position servos that apply ``500 x ctrl - 200 x q``: the control that holds a joint at ``q*`` against
-    gravity is ``(200 q* + bias) / 500``, to which it adds a stiffer and damped feedback on the error
-    (gains ``kp``, ``kd``) so that the 5 kg arm follows in a few actions instead of sagging and swinging.
-    The wrist's servos (``10 x ctrl - 10 x q``) get the same gravity term.
+Like MetaWorld's scripted policies they read the simulator's state (the latch's and hinge's angles, where the
+lever and the hinge are; where the nail and the hammer's head are) and move the hand by feedback on it, so
+each action follows from the state the policy will see, smoothly. Their pieces:
+
+  * ``ArmServo`` places a point of the palm (or a point fixed in the palm's frame, such as a held tool) by
+    inverse kinematics on the arm's joints (damped least squares on a kinematics-only copy of the model) and
+    turns joint targets into actions. The arm's actuators are position servos that apply
+    ``500 x ctrl - 200 x q``: the control that holds a joint at ``q*`` against gravity is
+    ``(200 q* + bias) / 500``, to which it adds a stiffer and damped feedback on the error (gains ``kp``,
+    ``kd``) so that the 5 kg arm follows in a few actions instead of sagging and swinging. The wrist's servos
+    (``10 x ctrl - 10 x q``) get the same gravity term.
   * ``ScriptedDoor`` moves a target for the palm along the task's phases, at most ``speed`` metres an
     action:
       1. approach: roll the forearm a quarter turn (palm facing the latch, little finger down), fingers
@@ -22,6 +26,7 @@ policy will see, smoothly. Its pieces:
          ahead, until the door is past ``release`` radians;
       5. release: open the fingers and back the palm away from the lever; the door swings on (the arm
          cannot reach the lever at 1.35 rad, the success angle).
+  * ``ScriptedHammer``: its phases are in its docstring.
 
 Measured over seeded episodes: docs/adroit.md, "Experts made here".
 """
@@ -40,7 +45,8 @@ class ArmServo:
     """Inverse kinematics for a point of the palm, and the actions that hold the arm's joint targets."""
 
     def __init__(self, env, kp: float, kd: float, free: tuple[str, ...] = DOOR_POSITION_JOINTS,
-                 stiffened: tuple[str, ...] = DOOR_POSITION_JOINTS):
+                 stiffened: tuple[str, ...] = DOOR_POSITION_JOINTS,
+                 limits: dict[str, tuple[float, float]] | None = None):
         import mujoco
 
         m = env.sim.model
@@ -54,6 +60,7 @@ class ArmServo:
         self.qadr = {n: int(m.jnt_qposadr[j]) for n, j in joints.items()}
         self.dadr = {n: int(m.jnt_dofadr[j]) for n, j in joints.items()}
         self.range = {n: m.jnt_range[j].copy() for n, j in joints.items()}
+        self.range.update({n: np.array(r, dtype=np.float64) for n, r in (limits or {}).items()})  # narrower, for IK
         self.palm = m.body("palm").id
         # the palm's largest collision box: its centre is the palm's centre, the point the script places
         boxes = [g for g in range(m.ngeom) if m.geom_bodyid[g] == self.palm and m.geom_contype[g]]
@@ -73,14 +80,15 @@ class ArmServo:
         return d.xmat[self.palm].reshape(3, 3).T @ (point - d.xpos[self.palm])
 
     def solve(self, d, target: np.ndarray, fixed: dict[str, float], offset: np.ndarray | None = None,
-              iterations: int = 20) -> dict[str, float]:
+              iterations: int = 20, start: dict[str, float] | None = None) -> dict[str, float]:
         """Targets for the ``free`` joints that put the palm's centre (or the ``offset`` point) at ``target``,
-        with the ``fixed`` joints at their given values; joints stop at their limits."""
+        with the ``fixed`` joints at their given values; joints stop at their limits. The search starts from
+        the joints' present angles, or from ``start`` where given; ``self.error`` is the distance left."""
         import mujoco
 
         m, k = self.model, self._kin
         k.qpos[:] = d.qpos
-        for n, v in fixed.items():
+        for n, v in {**(start or {}), **fixed}.items():
             k.qpos[self.qadr[n]] = v
         cols = [self.dadr[n] for n in self.free]
         for _ in range(iterations):
@@ -95,7 +103,22 @@ class ArmServo:
             step = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(3), error)
             for n, dq in zip(self.free, step):
                 k.qpos[self.qadr[n]] = np.clip(k.qpos[self.qadr[n]] + dq, *self.range[n])
+        mujoco.mj_kinematics(m, k)
+        x = self.palm_centre(k) if offset is None else self.palm_point(k, offset)
+        self.error = float(np.linalg.norm(target - x))
         return {**{n: float(k.qpos[self.qadr[n]]) for n in self.free}, **fixed}
+
+    def search(self, d, target: np.ndarray, offset: np.ndarray, per_joint: int = 5) -> dict[str, float]:
+        """``solve`` from every point of a grid over the free joints' ranges (``per_joint`` angles each), then
+        refined from the best: for targets near the edge of reach, where one start ends at a joint's limit."""
+        import itertools
+
+        best, error = None, np.inf
+        for angles in itertools.product(*(np.linspace(*self.range[n], per_joint) for n in self.free)):
+            solution = self.solve(d, target, {}, offset, iterations=15, start=dict(zip(self.free, angles)))
+            if self.error < error:
+                best, error = solution, self.error
+        return self.solve(d, target, {}, offset, iterations=40, start=best)
 
     def action(self, env, targets: dict[str, float], fingers: dict[str, float]) -> np.ndarray:
         """The action in [-1, 1] that holds the joints in ``targets`` there against gravity (the stiffened ones
@@ -230,3 +253,125 @@ class ScriptedDoor:
         s = self.settings
         return np.array([axis[0] + s.reach * np.cos(angle), lever_y - s.in_front,
                          axis[2] - s.reach * np.sin(angle) + s.edge + height])
+
+
+HAMMER_JOINTS = ("ARRx", "ARRy", "WRJ1", "WRJ0")  # the hammer's arm pitches and yaws; the wrist yaws and flexes
+THUMB = ("THJ4", "THJ3", "THJ2", "THJ1", "THJ0")
+
+
+@dataclass(frozen=True)
+class HammerSettings:
+    grip_yaw: float = -0.15  # rad of the arm's yaw (ARRy) at the grasp: the hand over the handle's far end
+    grip_wrist: float = 0.175  # rad of the wrist's yaw (WRJ1, its upper limit) at the grasp
+    flex: float = 0.4  # rad of the wrist's flexion (WRJ0) while grasping and lifting: the palm over the handle
+    down: float = 0.22  # rad of the arm's pitch (ARRx) that lowers the open hand onto the handle
+    reach_rate: float = 0.03  # rad an action each arm and wrist joint moves to its grasping angle
+    settle: int = 3  # actions the hand rests on the handle before closing
+    curl: float = 1.6  # rad, every finger joint's target (J2, J1, J0) closed; the fingers stop on the handle
+    thumb: tuple[float, ...] = (0.5, 1.3, 0.2, 0.5, -1.5)  # rad, THJ4 ... THJ0 closed
+    close_steps: int = 8  # actions over which the hand closes
+    hold: int = 10  # actions from the start of the closing to the lift
+    up: float = -0.15  # rad of the arm's pitch with the hammer lifted
+    lift_rate: float = 0.03  # rad an action, lifting
+    lifted: int = 8  # actions from the start of the lift before aiming
+    flex_range: tuple[float, float] = (0.0, 0.6)  # rad the wrist may flex while aiming and striking: the grip
+    # lets the head-heavy hammer turn out of the hand beyond these
+    contact: float = 0.025  # m from the head's centre to the nail head's face when they touch
+    back: float = 0.06  # m behind the nail head, along the nail, where the head starts its strike
+    aim_rate: float = 0.02  # rad an action each joint moves while aiming
+    aim_steps: int = 25  # actions at most to aim
+    strike: float = 0.04  # m an action the head's target moves along the nail: fast enough to hit
+    beyond: float = 0.12  # m past the nail's goal that the strike aims: the arm keeps pushing as it gets there
+    kp: float = 1000.0  # extra stiffness of the arm's servos, as the door's
+    kd: float = 40.0  # damping added to the arm's servos, as the door's
+
+    def describe(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class ScriptedHammer:
+    """The hammer's scripted expert; ``reset(env, seed)`` before each episode. Its phases:
+
+      1. reach: the hand open, the arm and the wrist turn (at ``reach_rate``) to yaw the hand over the handle's
+         far end, flex the wrist and pitch the hand down onto the handle;
+      2. grasp: the fingers and the thumb close round the handle;
+      3. lift: pitch back up with the hammer;
+      4. aim: the joints go, at ``aim_rate``, to the angles (found by a grid search and inverse kinematics for
+         the head's centre, a point fixed in the palm's frame as the hand holds it) that put the head ``back``
+         behind the nail head, on the nail's line;
+      5. strike: the head's target runs along the nail at ``strike`` metres an action to ``beyond`` past the
+         nail's goal; the swing's momentum drives the nail against its 2.5 N of friction, the last
+         centimetre further than the arm can reach standing still.
+    The nail's line is read from the board's pose, its head from the simulator (the board's height is the
+    episode's randomness).
+    """
+
+    PHASES = ("reach", "grasp", "lift", "aim", "strike")
+
+    def __init__(self, settings: HammerSettings | None = None):
+        self.settings = settings or HammerSettings()
+        self.phase = "reach"
+        self.servo: ArmServo | None = None
+
+    def describe(self) -> dict:
+        return {"expert": "ScriptedHammer", "task": "adroit-hammer", **self.settings.describe()}
+
+    def reset(self, env, seed: int) -> None:
+        m, d = env.sim.model, env.sim.data
+        s = self.settings
+        self.servo = ArmServo(env, s.kp, s.kd, free=HAMMER_JOINTS, stiffened=HAMMER_JOINTS[:2],
+                              limits={"WRJ0": s.flex_range})
+        self._head = m.geom("head").id
+        self._nail, self._goal = m.site("S_target").id, m.site("nail_goal").id
+        self._along = -d.xmat[m.body("nail_board").id].reshape(3, 3)[:, 2]  # the way the nail goes in
+        self._fingers = [n for n in self.servo.names if n[-2:] in ("J2", "J1", "J0") and n[:2] not in ("TH", "WR")]
+        self.phase, self._t, self._since = "reach", 0, 0
+        self._joints = {n: 0.0 for n in HAMMER_JOINTS}
+        self._closed = 0.0
+        self._aim: dict[str, float] | None = None
+        self._target = self._start = self._solution = None
+
+    def act(self, env) -> np.ndarray:
+        if self.servo is None:
+            raise RuntimeError("ScriptedHammer.reset(env, seed) must come before act(env)")
+        s, d, q = self.settings, env.sim.data, self._joints
+        elapsed = self._t - self._since
+        if self.phase == "reach":
+            grip = {"ARRx": s.down, "ARRy": s.grip_yaw, "WRJ1": s.grip_wrist, "WRJ0": s.flex}
+            for n, v in grip.items():
+                q[n] += float(np.clip(v - q[n], -s.reach_rate, s.reach_rate))
+            if q != grip:
+                self._since = self._t
+            elif elapsed >= s.settle:
+                self.phase, self._since, elapsed = "grasp", self._t, 0
+        if self.phase == "grasp":
+            self._closed = min(1.0, (elapsed + 1) / s.close_steps)
+            if self._closed >= 1.0 and elapsed >= s.hold:
+                self.phase, self._since = "lift", self._t
+        elif self.phase == "lift":
+            q["ARRx"] = max(s.up, q["ARRx"] - s.lift_rate)
+            if q["ARRx"] <= s.up and elapsed > s.lifted:
+                self.phase, self._since, elapsed = "aim", self._t, 0
+        if self.phase in ("aim", "strike"):
+            head = d.geom_xpos[self._head]
+            offset = self.servo.offset_of(d, head)  # where the head is in the hand now
+            if self.phase == "aim":
+                if self._aim is None:
+                    nail = d.site_xpos[self._nail]
+                    self._start = nail - (s.contact + s.back) * self._along
+                    self._aim = self.servo.search(d, self._start, offset)
+                for n in HAMMER_JOINTS:
+                    q[n] += float(np.clip(self._aim[n] - q[n], -s.aim_rate, s.aim_rate))
+                if (np.linalg.norm(head - self._start) < 0.01 and elapsed > 5) or elapsed > s.aim_steps:
+                    self.phase, self._since, self._target = "strike", self._t, self._start.copy()
+                    self._solution = dict(self._aim)
+            else:
+                end = d.site_xpos[self._goal] - (s.contact - s.beyond) * self._along
+                step = end - self._target
+                self._target = self._target + step * min(1.0, s.strike / max(float(np.linalg.norm(step)), 1e-9))
+                self._solution = self.servo.solve(d, self._target, {}, offset, iterations=40, start=self._solution)
+                q.update(self._solution)
+        fingers = {n: s.curl * self._closed for n in self._fingers}
+        fingers.update({n: v * self._closed for n, v in zip(THUMB, s.thumb)})
+        self._t += 1
+        return self.servo.action(env, q, fingers)
