@@ -20,6 +20,12 @@ Adroit hammer's arm and wrist against its fingers, say): a mean over every chann
 channels that move the hand to the object are the ones a policy has not learnt. ``--plot OUT.png`` draws,
 for the first run and two of its episodes, the demonstrated action of the first group's channels at each
 step against three sampled predictions (the first executed action of each window's chunk).
+
+``--by-t`` prints, for the bridge's and the diffusion heads (both predict the clean chunk), the one-step
+prediction's L1 at noise levels t/T = 0.1 ... 1: the network given the forward process's sample at t (the
+bridge's a_t between the chunk and z_obs, the diffusion's noised chunk), not a sampled chain. At t = T the
+diffusion sees pure noise and the bridge sees z_obs: both predict from the observation alone, which is the
+first step of their samplers.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bridgepolicy import unidb
 from bridgepolicy.consistency_fm import sample_euler
 from bridgepolicy.data.dataset import WindowDataset, load_dataset
 from bridgepolicy.keys import ACTION
@@ -115,6 +122,52 @@ def fit_error(run: Path, dataset: str | None, seed: int, batch: int = 256,
     return row
 
 
+BY_T = (0.1, 0.25, 0.5, 0.75, 0.9, 1.0)
+
+
+def one_step_error(run: Path, dataset: str | None, seed: int, batch: int = 256,
+                   channels: list[str] = ()) -> dict[str, float | str]:
+    """The clean-chunk prediction's L1 at each t/T of ``BY_T``, one forward pass on the forward process's
+    sample (seeded noise), over every training window; per channel group too."""
+    policy, demos = _load(run, dataset)
+    c = policy.config
+    if policy.name not in ("bridge", "diffusion"):
+        raise SystemExit(f"--by-t reads the bridge's and the diffusion heads; {run.name} is {policy.name!r}")
+    groups = [("all", list(range(c.action_dim)))] + parse_channels(list(channels), c.action_dim)
+    windows = _windows(policy, demos)
+    T = c.T if policy.name == "bridge" else c.num_train_timesteps
+    sums = {(f, g): 0.0 for f in BY_T for g, _ in groups}
+    generator = torch.Generator().manual_seed(seed)
+    with torch.inference_mode():
+        for start in range(0, len(windows), batch):
+            action, obs, cond = _encoded(policy, windows, np.arange(start, min(start + batch, len(windows))))
+            z_obs = policy.observation_prior(obs) if policy.name == "bridge" else None
+            for f in BY_T:
+                noise = torch.randn(action.shape, generator=generator)
+                if policy.name == "bridge":  # t in 1..T; a_T = z_obs
+                    t = torch.full((len(action),), max(1, round(f * T)), dtype=torch.long)
+                    pred = policy.a_theta(unidb.q_sample(action, z_obs, t, noise, policy.schedule), z_obs, t, cond)
+                else:  # t in 0..T-1; T - 1 is the scheduler's pure-noise end
+                    t = torch.full((len(action),), max(0, round(f * T) - 1), dtype=torch.long)
+                    pred = policy.unet(policy.noise_scheduler.add_noise(action, noise, t), t, cond)
+                for g, chans in groups:
+                    sums[(f, g)] += float((pred - action)[..., chans].abs().mean()) * len(action)
+    row: dict[str, float | str] = {"run": run.name, "head": policy.name}
+    for g, _ in groups:
+        for f in BY_T:
+            row[f"t/T={f:g} [{g}]"] = sums[(f, g)] / len(windows)
+    return row
+
+
+def _print_table(rows: list[dict]) -> None:
+    columns = list(dict.fromkeys(k for r in rows for k in r))
+    print("| " + " | ".join(columns) + " |")
+    print("|" + "---|" * len(columns))
+    for r in rows:
+        cells = (f"{r[k]:.3f}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k in columns)
+        print("| " + " | ".join(cells) + " |")
+
+
 def plot_channels(run: Path, dataset: str | None, chans: list[int], out: Path, seed: int,
                   episodes: tuple[int, ...] = (0, 5), samples: int = 3) -> None:
     """Demonstrated against sampled first executed actions, step by step, for ``chans`` of two episodes."""
@@ -158,16 +211,16 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--channels", nargs="+", default=[], metavar="GROUP",
                     help="groups of action channels to report apart, e.g. 0-3 4-25")
+    ap.add_argument("--by-t", action="store_true",
+                    help="the one-step clean-chunk error at noise levels t/T (bridge and diffusion heads)")
     ap.add_argument("--plot", type=Path, metavar="OUT.png",
                     help="draw the first group's channels (default 0-3), demonstrated against sampled")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    rows = [fit_error(run, args.dataset, args.seed, channels=args.channels) for run in args.runs]
-    columns = list(dict.fromkeys(k for r in rows for k in r))
-    print("| " + " | ".join(columns) + " |")
-    print("|" + "---|" * len(columns))
-    for r in rows:
-        print("| " + " | ".join(f"{r[k]:.3f}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k in columns) + " |")
+    if args.by_t:
+        _print_table([one_step_error(run, args.dataset, args.seed, channels=args.channels) for run in args.runs])
+        return
+    _print_table([fit_error(run, args.dataset, args.seed, channels=args.channels) for run in args.runs])
     if args.plot:
         action_dim = load_policy(args.runs[0] / "policy").config.action_dim
         _, chans = parse_channels(args.channels[:1] or ["0-3"], action_dim)[0]
