@@ -25,7 +25,9 @@ step against three sampled predictions (the first executed action of each window
 prediction's L1 at noise levels t/T = 0.1 ... 1: the network given the forward process's sample at t (the
 bridge's a_t between the chunk and z_obs, the diffusion's noised chunk), not a sampled chain. At t = T the
 diffusion sees pure noise and the bridge sees z_obs: both predict from the observation alone, which is the
-first step of their samplers.
+first step of their samplers. ``input effect``: the mean |change| of the prediction at t/T = 0.1 when the
+network's input (there nearly the demonstrated chunk itself) is replaced by zeros; near 0, the network
+predicts from the observation alone and its sampler's chain does not matter.
 """
 
 from __future__ import annotations
@@ -152,7 +154,13 @@ def one_step_error(run: Path, dataset: str | None, seed: int, batch: int = 256,
                     pred = policy.unet(policy.noise_scheduler.add_noise(action, noise, t), t, cond)
                 for g, chans in groups:
                     sums[(f, g)] += float((pred - action)[..., chans].abs().mean()) * len(action)
-    row: dict[str, float | str] = {"run": run.name, "head": policy.name}
+                if f == BY_T[0]:  # how much the prediction moves when its input is replaced by zeros
+                    zeros = torch.zeros_like(action)
+                    blind = (policy.a_theta(zeros, z_obs, t, cond) if policy.name == "bridge"
+                             else policy.unet(zeros, t, cond))
+                    sums["input"] = sums.get("input", 0.0) + float((pred - blind).abs().mean()) * len(action)
+    row: dict[str, float | str] = {"run": run.name, "head": policy.name,
+                                   f"input effect at t/T={BY_T[0]:g}": sums["input"] / len(windows)}
     for g, _ in groups:
         for f in BY_T:
             row[f"t/T={f:g} [{g}]"] = sums[(f, g)] / len(windows)
