@@ -181,6 +181,23 @@ def test_the_scripted_door_opens_the_door_and_collect_keeps_it_with_its_provenan
     assert demos.attrs["env"]["task"] == "adroit-door" and "gymnasium-robotics" in demos.attrs["versions"]
 
 
+def _scripted_episode(env, expert, seed, probe_phase, probe):
+    """Run a script for 100 actions from reset(seed): (its phases in the order entered, its actions, what
+    ``probe(model, data)`` read when it entered ``probe_phase``)."""
+    env.reset(seed=seed)
+    expert.reset(env, seed)
+    m, d = env.sim.model, env.sim.data
+    seen, actions, probed = [], [], None
+    for _ in range(100):
+        actions.append(expert.act(env))
+        if not seen or seen[-1] != expert.phase:
+            seen.append(expert.phase)
+            if expert.phase == probe_phase:
+                probed = probe(m, d)
+        env.step(actions[-1], observe=False)
+    return seen, np.array(actions), probed
+
+
 def test_the_scripted_door_goes_through_its_phases_smoothly_and_needs_a_reset_first():
     """Seeds 0-2: approach, press, hook, pull and release in that order, the latch undone before the hook
     and the door past 1.35 rad at the end; the arm's actions change by at most 0.45 from one action to the
@@ -190,24 +207,15 @@ def test_the_scripted_door_goes_through_its_phases_smoothly_and_needs_a_reset_fi
         with pytest.raises(RuntimeError, match="reset"):
             ScriptedDoor().act(env)
         for seed in range(3):
-            expert, seen, actions = ScriptedDoor(), [], []
-            env.reset(seed=seed)
-            expert.reset(env, seed)
+            seen, actions, latch_at_hook = _scripted_episode(
+                env, ScriptedDoor(), seed, "hook", lambda m, d: d.qpos[m.jnt_qposadr[m.joint("latch").id]])
             m, d = env.sim.model, env.sim.data
-            latch_at_hook = None
-            for _ in range(100):
-                actions.append(expert.act(env))
-                if not seen or seen[-1] != expert.phase:
-                    seen.append(expert.phase)
-                    if expert.phase == "hook":
-                        latch_at_hook = d.qpos[m.jnt_qposadr[m.joint("latch").id]]
-                env.step(actions[-1], observe=False)
             assert seen == list(ScriptedDoor.PHASES)
             assert latch_at_hook > 1.35
             measures = env.goal_measures()  # what the evaluator records of an episode
             assert measures["hinge"] == d.qpos[m.jnt_qposadr[m.joint("door_hinge").id]] > 1.35
             assert measures["latch"] > 1.35
-            arm = np.abs(np.diff(np.array(actions)[:, :4], axis=0))
+            arm = np.abs(np.diff(actions[:, :4], axis=0))
             assert arm.max() <= 0.45 and np.isfinite(actions).all()
     finally:
         env.close()
@@ -267,24 +275,15 @@ def test_the_scripted_hammer_grasps_lifts_and_strikes_in_order_smoothly_and_need
         with pytest.raises(RuntimeError, match="reset"):
             ScriptedHammer().act(env)
         for seed in (0, 3):
-            expert, seen, actions = ScriptedHammer(), [], []
-            env.reset(seed=seed)
-            expert.reset(env, seed)
+            seen, actions, hammer_at_aim = _scripted_episode(
+                env, ScriptedHammer(), seed, "aim", lambda m, d: float(d.xpos[m.body("Object").id][2]))
             m, d = env.sim.model, env.sim.data
-            hammer_at_aim = None
-            for _ in range(100):
-                actions.append(expert.act(env))
-                if not seen or seen[-1] != expert.phase:
-                    seen.append(expert.phase)
-                    if expert.phase == "aim":
-                        hammer_at_aim = float(d.xpos[m.body("Object").id][2])
-                env.step(actions[-1], observe=False)
             assert seen == list(ScriptedHammer.PHASES)
             assert hammer_at_aim > 0.15  # lifted from 0.035 m, where it lies
             assert env.goal_measures()["nail_depth"] > 0.081
             nail, goal = d.site_xpos[m.site("S_target").id], d.site_xpos[m.site("nail_goal").id]
             assert np.linalg.norm(nail - goal) < 0.01
-            arm = np.abs(np.diff(np.array(actions)[:, :4], axis=0))
+            arm = np.abs(np.diff(actions[:, :4], axis=0))
             assert arm.max() <= 0.4 and np.isfinite(actions).all()
     finally:
         env.close()
