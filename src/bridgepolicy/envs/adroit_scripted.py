@@ -338,8 +338,8 @@ class ScriptedHammer:
         elapsed = self._t - self._since
         if self.phase == "reach":
             grip = {"ARRx": s.down, "ARRy": s.grip_yaw, "WRJ1": s.grip_wrist, "WRJ0": s.flex}
-            for n, v in grip.items():
-                q[n] += float(np.clip(v - q[n], -s.reach_rate, s.reach_rate))
+            for n, v in grip.items():  # each joint steps towards its angle and lands on it exactly
+                q[n] = v if abs(v - q[n]) <= s.reach_rate else q[n] + float(np.copysign(s.reach_rate, v - q[n]))
             if q != grip:
                 self._since = self._t
             elif elapsed >= s.settle:
