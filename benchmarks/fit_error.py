@@ -148,16 +148,17 @@ def one_step_error(run: Path, dataset: str | None, seed: int, batch: int = 256,
                 noise = torch.randn(action.shape, generator=generator)
                 if policy.name == "bridge":  # t in 1..T; a_T = z_obs
                     t = torch.full((len(action),), max(1, round(f * T)), dtype=torch.long)
-                    pred = policy.a_theta(unidb.q_sample(action, z_obs, t, noise, policy.schedule), z_obs, t, cond)
+                    x_t = unidb.q_sample(action, z_obs, t, noise, policy.schedule)
+                    net = lambda x: policy.a_theta(x, z_obs, t, cond)  # noqa: E731
                 else:  # t in 0..T-1; T - 1 is the scheduler's pure-noise end
                     t = torch.full((len(action),), max(0, round(f * T) - 1), dtype=torch.long)
-                    pred = policy.unet(policy.noise_scheduler.add_noise(action, noise, t), t, cond)
+                    x_t = policy.noise_scheduler.add_noise(action, noise, t)
+                    net = lambda x: policy.unet(x, t, cond)  # noqa: E731
+                pred = net(x_t)
                 for g, chans in groups:
                     sums[(f, g)] += float((pred - action)[..., chans].abs().mean()) * len(action)
                 if f == BY_T[0]:  # how much the prediction moves when its input is replaced by zeros
-                    zeros = torch.zeros_like(action)
-                    blind = (policy.a_theta(zeros, z_obs, t, cond) if policy.name == "bridge"
-                             else policy.unet(zeros, t, cond))
+                    blind = net(torch.zeros_like(action))
                     sums["input"] = sums.get("input", 0.0) + float((pred - blind).abs().mean()) * len(action)
     row: dict[str, float | str] = {"run": run.name, "head": policy.name,
                                    f"input effect at t/T={BY_T[0]:g}": sums["input"] / len(windows)}
