@@ -248,3 +248,21 @@ def test_an_adroit_twin_has_a_table_of_its_own_with_its_axis_s_variants_and_pape
     assert "Cells done: 0 of 8 (2 tasks x 2 variants x seeds 0/1)" in text
     assert "| Adroit Door | 0.84 | 0.83 |" in text and "| mean of the 2 tasks | - | - |" in text
     assert "coffee-push" not in text  # MetaWorld's rows stay in the MetaWorld axis's table
+
+
+def test_an_axis_table_sets_a_variant_against_the_default_on_the_seeds_both_have(tmp_path):
+    from bridgepolicy.ablation_report import axis_section
+    from bridgepolicy.bench import Cell
+
+    off_variant = Variant("off", "off", sweep=(("policy.alpha", 0.0),))
+    axis = Axis("x", "x", "?", ("a",), (0, 1, 2), (Variant("on"), off_variant), default="on")
+    records = {}
+    for seed, rate in enumerate([0.25, 0.30, 0.50]):  # the default on three seeds, the last one a good seed
+        cell = Cell("a", "BridgePolicy", seed, (), "")
+        records[cell.id] = _record(cell, rate)
+    off = Cell("a", "BridgePolicy", 2, (("policy.alpha", 0.0),), "off")
+    records[off.id] = _record(off, 0.60)  # the variant on the good seed alone
+    text = axis_section(axis, records, tmp_path)
+    assert "| a | 0.35±0.11 (n=3) | 0.60 (n=1) |" in text
+    # 0.60 - 0.50 on seed 2, not 0.60 - 0.35 against the mean of three seeds
+    assert next(line for line in text if line.startswith("| off | ")).startswith("| off | +0.10 [")

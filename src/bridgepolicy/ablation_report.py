@@ -23,8 +23,8 @@ from bridgepolicy.viz import figure
 TEXT = {
     "differences": (
         "The difference to the default: each entry is a variant's final success minus the default's ({default}), "
-        "within the same row: per task "
-        "with the episodes pooled over seeds (Newcombe's 95% interval, which leaves out the spread between "
+        "within the same row, on the seeds both have (a seed that one of the two lacks is left out): per task "
+        "with the episodes pooled over those seeds (Newcombe's 95% interval, which leaves out the spread between "
         "training seeds), and over the tasks with a 95% interval that counts that spread (Welch, as in "
         "results.md; - where a task has fewer than 2 seeds on a side). **Bold**: the interval excludes 0."
     ),
@@ -67,11 +67,19 @@ def _columns(axis: Axis) -> list[str]:
     return list(dict.fromkeys(v.column for v in axis.variants))
 
 
+def _same_seeds(a: list[dict], b: list[dict]) -> tuple[list[dict], list[dict]]:
+    """a's and b's records of the seeds both have: a seed's own default is its pair, so that a variant run on
+    one good seed is not set against the mean of three."""
+    both = {r["seed"] for r in a} & {r["seed"] for r in b}
+    return [r for r in a if r["seed"] in both], [r for r in b if r["seed"] in both]
+
+
 def _paired(table, axis: Axis, row_a: str, col_a: str, row_b: str, col_b: str) -> tuple[list[str], str]:
-    """(per-task pooled differences, the over-tasks difference) of (row_a, col_a) minus (row_b, col_b)."""
+    """(per-task pooled differences, the over-tasks difference) of (row_a, col_a) minus (row_b, col_b), each on
+    the seeds both have."""
     cells, ours, theirs = [], {}, {}
     for task in axis.tasks:
-        a, b = table.get((task, row_a, col_a), []), table.get((task, row_b, col_b), [])
+        a, b = _same_seeds(table.get((task, row_a, col_a), []), table.get((task, row_b, col_b), []))
         if not a or not b:
             cells.append("-")
             continue
