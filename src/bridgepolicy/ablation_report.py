@@ -67,29 +67,17 @@ def _columns(axis: Axis) -> list[str]:
     return list(dict.fromkeys(v.column for v in axis.variants))
 
 
-def _same_seeds(a: list[dict], b: list[dict]) -> tuple[list[dict], list[dict]]:
-    """a's and b's records of the seeds both have: a seed's own default is its pair, so that a variant run on
-    one good seed is not set against the mean of three."""
-    both = {r["seed"] for r in a} & {r["seed"] for r in b}
-    return [r for r in a if r["seed"] in both], [r for r in b if r["seed"] in both]
-
-
 def _paired(table, axis: Axis, row_a: str, col_a: str, row_b: str, col_b: str) -> tuple[list[str], str]:
-    """(per-task pooled differences, the over-tasks difference) of (row_a, col_a) minus (row_b, col_b), each on
-    the seeds both have."""
-    cells, ours, theirs = [], {}, {}
-    for task in axis.tasks:
-        a, b = _same_seeds(table.get((task, row_a, col_a), []), table.get((task, row_b, col_b), []))
-        if not a or not b:
-            cells.append("-")
-            continue
-        cells.append(_interval_text(*difference_interval(*pooled_successes(a), *pooled_successes(b))))
-        ours[task], theirs[task] = _rates(a), _rates(b)
-    over = "-"
-    if len(ours) == len(axis.tasks):
-        est = seed_spread_difference(ours, theirs)
-        over = _interval_text(*est) if est is not None else "-"
-    return cells, over
+    """(per-task pooled differences, the over-tasks difference) of (row_a, col_a) minus (row_b, col_b), paired by
+    seed as the reading's contrasts are: a variant run on one good seed is not set against the mean of three."""
+    def by_seed(row: str, col: str) -> dict[tuple[str, int], dict]:
+        return {(t, r["seed"]): r for t in axis.tasks for r in table.get((t, row, col), [])
+                if r.get("final_success_rate") is not None}
+
+    c = _contrast(axis, col_a, by_seed(row_a, col_a), by_seed(row_b, col_b))
+    cells = [_interval_text(*est) if (est := c.pooled(task)) else "-" for task in axis.tasks]
+    over = c.over_tasks()
+    return cells, _interval_text(*over) if over else "-"
 
 
 def axis_section(axis: Axis, records: dict[str, dict[str, Any]], img_dir: Path) -> list[str]:
@@ -300,10 +288,11 @@ class Contrast:
     def n_pairs(self) -> int:
         return sum(len(v) for v in self.pairs.values())
 
-    def pooled(self) -> tuple[float, float, float] | None:
-        """The difference with the episodes of every pair pooled (Newcombe); None without a pair."""
-        ours = [a for v in self.pairs.values() for a, _ in v]
-        theirs = [b for v in self.pairs.values() for _, b in v]
+    def pooled(self, task: str | None = None) -> tuple[float, float, float] | None:
+        """The difference with the episodes of every pair (of one task's, if named) pooled (Newcombe); None without
+        a pair."""
+        pairs = [p for t, v in self.pairs.items() if task in (None, t) for p in v]
+        ours, theirs = [a for a, _ in pairs], [b for _, b in pairs]
         return difference_interval(*pooled_successes(ours), *pooled_successes(theirs)) if ours else None
 
     def over_tasks(self) -> tuple[float, float, float] | None:
@@ -494,8 +483,8 @@ def write_ablation_report(suite: Suite, results_dirs: list[Path], out_md: Path) 
         "# Ablations: which part of BridgePolicy carries its gain", "",
         suite.description, "",
         f"Cells done: {len(mine)} of {len(known)} ({len(trained)} trained, {len(mine) - len(trained)} "
-        "evaluation-only). Made by `bridgepolicy bench --suite ablations` (one axis: `--suite ablate-NAME`) and `bridgepolicy "
-        "bench-report --suite ablations`; a table with cells missing says how many it holds.", "",
+        "evaluation-only). Made by `bridgepolicy bench --suite ablations` (one axis: `--suite ablate-NAME`) and "
+        "`bridgepolicy bench-report --suite ablations`; a table with cells missing says how many it holds.", "",
         "## Protocol", "",
         f"- demonstrations: {suite.episodes} expert episodes per task (seeds from 0), {suite.n_points} points, "
         "shared by every variant and seed but where the axis varies them (demonstrations, points);",
