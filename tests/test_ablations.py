@@ -266,3 +266,5 @@ def test_an_axis_table_sets_a_variant_against_the_default_on_the_seeds_both_have
     assert "| a | 0.35±0.11 (n=3) | 0.60 (n=1) |" in text
     # 0.60 - 0.50 on seed 2, not 0.60 - 0.35 against the mean of three seeds
     assert next(line for line in text if line.startswith("| off | ")).startswith("| off | +0.10 [")
+    # the mean row, too, sets the variant beside the default on seed 2 alone, not beside the mean of three
+    assert "| mean of the 1 tasks | 0.50 | 0.60 |" in text

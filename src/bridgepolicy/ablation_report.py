@@ -80,6 +80,22 @@ def _paired(table, axis: Axis, row_a: str, col_a: str, row_b: str, col_b: str) -
     return cells, _interval_text(*over) if over else "-"
 
 
+def _mean_row(axis: Axis, table, row: str, columns: list[str]) -> list[str]:
+    """Each column's mean over the tasks, on the seeds that every column done at all the tasks has at each task,
+    so that the row's entries compare (a column run on one good seed is not set beside the default's three);
+    - for a column not done at every task, or where no seed is common to the columns at a task."""
+    def seeds(task: str, col: str) -> dict[int, float]:
+        return {r["seed"]: r["final_success_rate"] for r in table.get((task, row, col), [])
+                if r.get("final_success_rate") is not None}
+
+    shown = [c for c in columns if all(seeds(t, c) for t in axis.tasks)]
+    common = {t: set.intersection(*(set(seeds(t, c)) for c in shown)) if shown else set() for t in axis.tasks}
+    if not all(common.values()):
+        return ["-"] * len(columns)
+    return [f"{np.mean([np.mean([seeds(t, c)[s] for s in common[t]]) for t in axis.tasks]):.2f}"
+            if c in shown else "-" for c in columns]
+
+
 def axis_section(axis: Axis, records: dict[str, dict[str, Any]], img_dir: Path) -> list[str]:
     table = axis_records(axis, records)
     columns, rows = _columns(axis), axis.rows
@@ -88,7 +104,8 @@ def axis_section(axis: Axis, records: dict[str, dict[str, Any]], img_dir: Path) 
     seeds = "/".join(map(str, axis.seeds))
     lines = [f"## {axis.title} (`ablate-{axis.name}`)", "", axis.question, "",
              f"Cells done: {done} of {n_cells} ({len(axis.tasks)} tasks x {len(axis.variants)} variants x seeds "
-             f"{seeds}). Final success, mean ± std over seeds (n); the default is **{axis.default}**."
+             f"{seeds}). Final success, mean ± std over seeds (n); the mean row takes, at each task, the seeds "
+             f"that all its columns have. The default is **{axis.default}**."
              + (f" The paper: {axis.paper}." if axis.paper else " The paper has no such table."), ""]
     first = ["task", *(["method"] if len(rows) > 1 else [])]
     lines += [table_row([*first, *columns]), "|---" * (len(first) + len(columns)) + "|"]
@@ -96,10 +113,7 @@ def axis_section(axis: Axis, records: dict[str, dict[str, Any]], img_dir: Path) 
         for task in axis.tasks:
             entries = [fmt_seeds(_rates(table.get((task, row, col), []))) for col in columns]
             lines.append(table_row([task, *([row] if len(rows) > 1 else []), *entries]))
-        means = []
-        for col in columns:
-            per_task = [np.mean(v) for t in axis.tasks if (v := _rates(table.get((t, row, col), [])))]
-            means.append(f"{np.mean(per_task):.2f}" if len(per_task) == len(axis.tasks) else "-")
+        means = _mean_row(axis, table, row, columns)
         lines.append(table_row([f"mean of the {len(axis.tasks)} tasks", *([row] if len(rows) > 1 else []), *means]))
     paper = paper_ablations().get(axis.base)
     if paper:
