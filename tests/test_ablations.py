@@ -160,6 +160,26 @@ def test_the_reading_takes_the_seed_spread_once_every_task_has_two_seeds_and_nam
     assert text[-2].endswith("none does yet, so every default stands.") and text[2].startswith("Provisional: 11 of 12")
 
 
+def test_the_reading_sets_each_suspect_default_against_its_variants():
+    from bridgepolicy.ablation_report import reading
+    from bridgepolicy.bench import Cell
+
+    l2 = Variant("L2", "l2", sweep=(("policy.loss", "l2"),))
+    axis = Axis("loss-adroit", "loss", "?", ("door", "pen"), (0, 1), (Variant("L1"), l2), default="L1")
+    text = "\n".join(reading([axis], {}, {}, 0, 8))
+    assert "(`ablate-aligner`); the L1 loss on Adroit" in text
+    assert "Against freezing at 33 steps: no pair yet." in text and "Against L1 on Adroit: no pair yet." in text
+    rates = {"L1": [0.0, 0.0, 0.25, 0.30], "L2": [0.55, 0.60, 0.30, 0.25]}  # door seeds 0-1, then the pen's
+    records = {}
+    for v in axis.variants:
+        for i, (task, seed) in enumerate((t, s) for t in axis.tasks for s in axis.seeds):
+            cell = Cell(task, v.method, seed, v.sweep, v.label)
+            records[cell.id] = _record(cell, rates[v.column][i])
+    text = "\n".join(reading([axis], records, {}, 8, 8))
+    # 34 of 80 episodes against 11 of 80 pooled; over the tasks (0.575 + 0.275) / 2 - (0.0 + 0.275) / 2
+    assert "Against L1 on Adroit: L2 +0.29 [" in text and "pooled (4 pairs), +0.29 [" in text
+
+
 def test_a_smoke_ablation_runs_evaluates_saved_policies_and_reports_the_files_numbers(tmp_path, capsys):
     axes, suite = _smoke_axes()
     results, data, runs = tmp_path / "results", tmp_path / "data", tmp_path / "runs"

@@ -433,6 +433,14 @@ def _fast_path_lean(f32: dict[str, Float32Pairs]) -> str:
                    "float32 one.")
 
 
+# axis -> (why its default is suspect, how its contrasts are introduced)
+SUSPECTS = {
+    "aligner": ("the freeze point, 33 of 2000 steps, inside the warmup", "Against freezing at 33 steps"),
+    "loss-adroit": ("the L1 loss on Adroit, which gave up the arm's 4 action channels for the hand's 24 on the "
+                    "door and the hammer in the swept cells of [adroit.md](adroit.md)", "Against L1 on Adroit"),
+}
+
+
 def _paragraphs(sentences: list[str]) -> list[str]:
     return [x for s in sentences for x in (s, "")]
 
@@ -456,14 +464,17 @@ def reading(axes: list[Axis], records: dict[str, dict[str, Any]], f32: dict[str,
               "cells in this suite is left out).", "", *_contrast_table(dp3), "", *_paragraphs(_findings(dp3, "DP3"))]
     if "DP3" in f32:
         lines += _paragraphs([_fast_path_lean(f32)])
-    lines += ["**Whether a default is an artefact of the small budget.** The freeze point is the suspect (33 "
-              "of 2000 steps, inside the warmup).", ""]
-    aligner = [c for c in trained if c.axis == "aligner"]
-    if aligner:
-        lines += ["Against freezing at 33 steps: " + "; ".join(
-            f"{c.name} {_interval_text(*c.pooled()).strip('*')} pooled ({c.n_pairs} pairs)"
-            + (f", {_interval_text(*c.over_tasks()).strip('*')} with the seed spread" if c.over_tasks() else "")
-            for c in aligner if c.pooled()) + ".", ""]
+    lines += ["**Whether a default is an artefact of the small budget.** The suspects: "
+              + "; ".join(f"{why} (`ablate-{axis}`)" for axis, (why, _) in SUSPECTS.items()) + ".", ""]
+    for axis, (_, against) in SUSPECTS.items():
+        found = [c for c in trained if c.axis == axis and c.pooled()]
+        if not found:
+            lines += [f"{against}: no pair yet.", ""]
+        else:
+            lines += [f"{against}: " + "; ".join(
+                f"{c.name} {_interval_text(*c.pooled()).strip('*')} pooled ({c.n_pairs} pairs)"
+                + (f", {_interval_text(*c.over_tasks()).strip('*')} with the seed spread" if c.over_tasks() else "")
+                for c in found) + ".", ""]
     _, moved = _excluding(trained, "over_tasks")
     lines.append("A default changes only on an interval with the seed spread that excludes 0; "
                  + ("none does yet, so every default stands." if not moved
