@@ -144,8 +144,9 @@ def test_the_reading_takes_the_seed_spread_once_every_task_has_two_seeds_and_nam
     row = next(line for line in text if line.startswith("| x | off | 4 (2 of 2) | "))
     # pooled: 72 of 80 episodes against 40 of 80; over the tasks: (0.925 + 0.875) / 2 - (0.55 + 0.45) / 2
     assert row.startswith("| x | off | 4 (2 of 2) | **+0.40 [") and row.count("**+0.40 [") == 2
-    assert text[-2] == "A default changes only on an interval with the seed spread that excludes 0; these do: x off " \
-                       + row.split(" | ")[-1].strip(" |*") + "."
+    assert text[-2] == "A default changes only where a setting beats it with an interval (with the seed spread) " \
+                       "above 0; these do: x off " + row.split(" | ")[-1].strip(" |*") + ". Every cell on this page " \
+                       "ran on the defaults its tables name."
     rows = [line for line in text if line.startswith("| x | ")]
     assert len(rows) == 3  # one against the default (DP3's own column is no setting of BridgePolicy's), two against DP3
     dp3 = rows[1:]
@@ -153,6 +154,12 @@ def test_the_reading_takes_the_seed_spread_once_every_task_has_two_seeds_and_nam
     assert dp3[0].split(" | ")[3].startswith("+0.00 [")  # 40 of 80 successes on both sides
     assert "With the seed spread, 1 of the 2 settings that have 2 seeds on every task differ from DP3 outside the " \
            "interval: x off +0.40 [" in "\n".join(text)
+
+    worse = {cid: {**r, "final_success_rate": 1.0 - r["final_success_rate"]} if cid.endswith("__off") else r
+             for cid, r in records.items()}  # off far below the default: a worse setting changes no default
+    text_worse = reading([axis], worse, {}, 12, 12)
+    assert next(line for line in text_worse if line.startswith("| x | off | 4 (2 of 2) | ")).count("**-0.40 [") == 2
+    assert text_worse[-2].endswith("none does yet, so every default stands.")
 
     records.pop(Cell("b", "BridgePolicy", 1, off.sweep, "off").id)  # task b has one pair left: no seed spread
     text = reading([axis], records, {}, 11, 12)

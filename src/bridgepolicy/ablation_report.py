@@ -475,10 +475,11 @@ def reading(axes: list[Axis], records: dict[str, dict[str, Any]], f32: dict[str,
                 f"{c.name} {_interval_text(*c.pooled()).strip('*')} pooled ({c.n_pairs} pairs)"
                 + (f", {_interval_text(*c.over_tasks()).strip('*')} with the seed spread" if c.over_tasks() else "")
                 for c in found) + ".", ""]
-    _, moved = _excluding(trained, "over_tasks")
-    lines.append("A default changes only on an interval with the seed spread that excludes 0; "
-                 + ("none does yet, so every default stands." if not moved
-                    else f"these do: {_names(moved)}."))
+    _, excluding = _excluding(trained, "over_tasks")
+    better = [(c, est) for c, est in excluding if est[1] > 0]  # a setting worse than its default changes nothing
+    lines.append("A default changes only where a setting beats it with an interval (with the seed spread) above 0; "
+                 + ("none does yet, so every default stands." if not better
+                    else f"these do: {_names(better)}. Every cell on this page ran on the defaults its tables name."))
     return lines + [""]
 
 
