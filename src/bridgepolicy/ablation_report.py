@@ -67,12 +67,16 @@ def _columns(axis: Axis) -> list[str]:
     return list(dict.fromkeys(v.column for v in axis.variants))
 
 
+def _seed_records(table, task: str, row: str, col: str) -> dict[int, dict]:
+    """seed -> the record of one table entry's cells that have a final success rate."""
+    return {r["seed"]: r for r in table.get((task, row, col), []) if r.get("final_success_rate") is not None}
+
+
 def _paired(table, axis: Axis, row_a: str, col_a: str, row_b: str, col_b: str) -> tuple[list[str], str]:
     """(per-task pooled differences, the over-tasks difference) of (row_a, col_a) minus (row_b, col_b), paired by
     seed as the reading's contrasts are: a variant run on one good seed is not set against the mean of three."""
     def by_seed(row: str, col: str) -> dict[tuple[str, int], dict]:
-        return {(t, r["seed"]): r for t in axis.tasks for r in table.get((t, row, col), [])
-                if r.get("final_success_rate") is not None}
+        return {(t, seed): r for t in axis.tasks for seed, r in _seed_records(table, t, row, col).items()}
 
     c = _contrast(axis, col_a, by_seed(row_a, col_a), by_seed(row_b, col_b))
     cells = [_interval_text(*est) if (est := c.pooled(task)) else "-" for task in axis.tasks]
@@ -85,8 +89,7 @@ def _mean_row(axis: Axis, table, row: str, columns: list[str]) -> list[str]:
     so that the row's entries compare (a column run on one good seed is not set beside the default's three);
     - for a column not done at every task, or where no seed is common to the columns at a task."""
     def seeds(task: str, col: str) -> dict[int, float]:
-        return {r["seed"]: r["final_success_rate"] for r in table.get((task, row, col), [])
-                if r.get("final_success_rate") is not None}
+        return {seed: r["final_success_rate"] for seed, r in _seed_records(table, task, row, col).items()}
 
     shown = [c for c in columns if all(seeds(t, c) for t in axis.tasks)]
     common = {t: set.intersection(*(set(seeds(t, c)) for c in shown)) if shown else set() for t in axis.tasks}
