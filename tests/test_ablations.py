@@ -20,11 +20,11 @@ def test_the_ablation_plan_runs_each_shared_cell_once_and_the_decisive_axes_firs
     suite = get_suite("ablations")
     plan = cells(suite)
     ids = [c.id for c in plan]
-    assert len(ids) == len(set(ids)) == 299
+    assert len(ids) == len(set(ids)) == 303
     assert sum(c.eval_only for c in plan) == 72  # NFE: 3 tasks x 3 seeds x 2 methods x 4 values besides 10
-    assert sum(len(a.cells()) for a in AXES) == 381  # so 82 cells are shared between axes
-    # the Adroit twins (door and pen) of the four axes the paper ran on them: 24 + 6 + 20 + 4 cells of their own
-    assert sum(c.task.startswith("adroit-") for c in plan) == 54
+    assert sum(len(a.cells()) for a in AXES) == 389  # so 86 cells are shared between axes
+    # the Adroit twins (door and pen) of the four axes the paper ran on them: 24 + 6 + 20 + 8 cells of their own
+    assert sum(c.task.startswith("adroit-") for c in plan) == 58
     # the default BridgePolicy cell of pick-place-wall, seed 0, stands in nine axes (all but demos) and runs once
     default = "pick-place-wall__BridgePolicy__seed0"
     assert sum(default in {c.id for c in a.cells()} for a in AXES) == 9 and ids.count(default) == 1
@@ -40,7 +40,7 @@ def test_the_ablation_plan_runs_each_shared_cell_once_and_the_decisive_axes_firs
     assert all(c.eval_only for c in plan[-72:])
     every_view = {c.id for name, s in SUITES.items() if name != "ablations" for c in cells(s)}
     assert every_view == set(ids) and {s.results_folder for s in SUITES.values()} == {"ablations"}
-    assert len(check_configs(suite, plan)) == 299  # every cell's config is valid
+    assert len(check_configs(suite, plan)) == 303  # every cell's config is valid
     # a default cell's id names that cell only, not the variants that extend it
     assert [c.id for c in only(plan, [default])] == [default]
 
@@ -59,6 +59,7 @@ def test_a_variant_sets_only_what_its_column_names():
     assert cell_data(suite, by_id["pick-place__DP3__seed0__points512"]) == (10, 512)
     assert cell_overrides(suite, by_id["coffee-pull__DP3+aligner__seed2"])["head"] == "diffusion-aligned"
     assert cell_overrides(suite, by_id["adroit-door__BridgePolicy__seed1__l2"])["policy"] == {"loss": "l2"}
+    assert cell_overrides(suite, by_id["adroit-pen__DP3__seed1__l1"])["policy"] == {"loss": "l1"}  # DP3's sweep
     assert base["precision"] == "bf16-encoders" and base["threads"] == 1  # the fast path
 
 
@@ -159,23 +160,24 @@ def test_the_reading_takes_the_seed_spread_once_every_task_has_two_seeds_and_nam
              for cid, r in records.items()}  # off far below the default: a worse setting changes no default
     text_worse = reading([axis], worse, {}, 12, 12)
     assert next(line for line in text_worse if line.startswith("| x | off | 4 (2 of 2) | ")).count("**-0.40 [") == 2
-    assert text_worse[-2].endswith("none does yet, so every default stands.")
+    assert text_worse[-2].endswith("none beats the defaults the tables have now.")
 
     records.pop(Cell("b", "BridgePolicy", 1, off.sweep, "off").id)  # task b has one pair left: no seed spread
     text = reading([axis], records, {}, 11, 12)
     assert next(line for line in text if line.startswith("| x | off | 3 (2 of 2) | ")).endswith(" | - |")
-    assert text[-2].endswith("none does yet, so every default stands.") and text[2].startswith("Provisional: 11 of 12")
+    assert text[-2].endswith("none beats the defaults the tables have now.") and text[2].startswith("Provisional: 11 of 12")
 
 
-def test_the_reading_sets_each_suspect_default_against_its_variants():
+def test_the_reading_sets_each_suspect_default_against_its_variants_and_says_which_changed():
     from bridgepolicy.ablation_report import reading
     from bridgepolicy.bench import Cell
 
     l2 = Variant("L2", "l2", sweep=(("policy.loss", "l2"),))
-    axis = Axis("loss-adroit", "loss", "?", ("door", "pen"), (0, 1), (Variant("L1"), l2), default="L1")
+    axis = Axis("loss-adroit", "loss", "?", ("door", "pen"), (0, 1), (Variant("L1"), l2), default="L2")
     text = "\n".join(reading([axis], {}, {}, 0, 8))
     assert "(`ablate-aligner`); the L1 loss on Adroit" in text
-    assert "Against freezing at 33 steps: no pair yet." in text and "Against L1 on Adroit: no pair yet." in text
+    assert "Against freezing at 33 steps: no pair yet." in text
+    assert "Against L2, Adroit's default now: no pair yet." in text and "Changed so far" not in text
     rates = {"L1": [0.0, 0.0, 0.25, 0.30], "L2": [0.55, 0.60, 0.30, 0.25]}  # door seeds 0-1, then the pen's
     records = {}
     for v in axis.variants:
@@ -183,8 +185,11 @@ def test_the_reading_sets_each_suspect_default_against_its_variants():
             cell = Cell(task, v.method, seed, v.sweep, v.label)
             records[cell.id] = _record(cell, rates[v.column][i])
     text = "\n".join(reading([axis], records, {}, 8, 8))
-    # 34 of 80 episodes against 11 of 80 pooled; over the tasks (0.575 + 0.275) / 2 - (0.0 + 0.275) / 2
-    assert "Against L1 on Adroit: L2 +0.29 [" in text and "pooled (4 pairs), +0.29 [" in text
+    # 11 of 80 episodes against 34 of 80 pooled; over the tasks (0.0 + 0.275) / 2 - (0.575 + 0.275) / 2
+    assert "Against L2, Adroit's default now: L1 -0.29 [" in text and "pooled (4 pairs), -0.29 [" in text
+    assert "none beats the defaults the tables have now." in text  # a setting worse than its default changes nothing
+    text = "\n".join(reading([get_axis("loss-adroit")], {}, {}, 0, 16))
+    assert "Changed so far: `ablate-loss-adroit`'s default, L2, was L1 for BridgePolicy" in text
 
 
 def test_a_smoke_ablation_runs_evaluates_saved_policies_and_reports_the_files_numbers(tmp_path, capsys):
@@ -265,15 +270,29 @@ def test_a_smoke_ablation_runs_evaluates_saved_policies_and_reports_the_files_nu
     assert again[1]["final_success_rate"] == nfe1["final_success_rate"]
 
 
-def test_an_adroit_twin_has_a_table_of_its_own_with_its_axis_s_variants_and_paper_numbers(tmp_path):
+def test_an_adroit_twin_has_a_table_of_its_own_with_its_axis_s_variants_on_adroit_s_tuned_loss(tmp_path):
     from bridgepolicy.ablation_report import axis_section
 
-    twin, axis = get_axis("loss-adroit"), get_axis("loss")
-    assert twin.tasks == ("adroit-door", "adroit-pen") and twin.variants == axis.variants and twin.seeds == (0, 1)
-    assert SUITES["ablate-loss-adroit"].plan == tuple(twin.cells())
-    text = "\n".join(axis_section(twin, {}, tmp_path))
-    assert "Cells done: 0 of 8 (2 tasks x 2 variants x seeds 0/1)" in text
-    assert "| Adroit Door | 0.84 | 0.83 |" in text and "| mean of the 2 tasks | - | - |" in text
+    heads, twin = get_axis("heads"), get_axis("heads-adroit")
+    assert twin.tasks == ("adroit-door", "adroit-pen") and twin.seeds == heads.seeds == (0, 1, 2)
+    assert SUITES["ablate-heads-adroit"].plan == tuple(twin.cells())
+    # BridgePolicy's columns train on L2 there, the other heads as on MetaWorld
+    tuned = {v.column: (v.sweep, v.label) for v in twin.variants}
+    assert tuned["Bridge"] == ((("policy.loss", "l2"),), "l2")
+    assert {c: tuned[c] for c in ("Regression", "Diffusion", "DP3 (no aligner)")} == {
+        v.column: (v.sweep, v.label) for v in heads.variants if v.method != "BridgePolicy"}
+    concat = next(v for v in get_axis("fusion-adroit").variants if v.column == "Concatenation")
+    assert concat.label == "concat_l2" and concat.sweep == (("policy.aligner.fusion", "concat"), ("policy.loss", "l2"))
+    # the L1/L2 axis, where that default came from, keeps BridgePolicy's L1 and has DP3's matching sweep as a row
+    loss = get_axis("loss-adroit")
+    assert (loss.default, loss.rows) == ("L2", ["BridgePolicy", "DP3"])
+    ids = {c.id for c in loss.cells()}
+    assert {"adroit-door__BridgePolicy__seed0", "adroit-door__BridgePolicy__seed0__l2",
+            "adroit-door__DP3__seed0__l1", "adroit-door__DP3__seed0"} <= ids
+    assert "adroit-door__BridgePolicy__seed0__l2" in {c.id for c in twin.cells()}  # the default cell, shared
+    text = "\n".join(axis_section(loss, {}, tmp_path))
+    assert "Cells done: 0 of 16 (2 tasks x 4 variants x seeds 0/1)" in text and "The default is **L2**" in text
+    assert "| Adroit Door | 0.84 | 0.83 |" in text and "| mean of the 2 tasks | DP3 | - | - |" in text
     assert "coffee-push" not in text  # MetaWorld's rows stay in the MetaWorld axis's table
 
 

@@ -313,3 +313,37 @@ def test_the_difference_over_tasks_counts_the_spread_between_seeds():
     assert seed_spread_difference({"a": [1.0, 0.2]}, {"a": [0.0, 0.1]}) == (pytest.approx(0.55), -1.0, 1.0)
     with pytest.raises(ValueError, match="same tasks"):
         seed_spread_difference({"a": ours}, {"b": theirs})
+
+
+def test_a_table_on_tuned_settings_trains_and_reports_its_tuned_cells_not_the_untuned_beside_them(tmp_path):
+    from bridgepolicy.bench import Suite, cell_config, tuned_plan
+    from bridgepolicy.bench_report import write_report
+    from bridgepolicy.policies import make_config
+
+    adroit3, cpu8 = get_suite("adroit3"), get_suite("cpu8")
+    by_id = {c.id: c for c in cells(adroit3)}
+    assert len(by_id) == 54 and "adroit-pen__BridgePolicy__seed2__policy.loss=l2" in by_id
+    assert "adroit-pen__BridgePolicy__seed2" not in by_id and "adroit-pen__DP3__seed2" in by_id
+
+    def loss(suite, cell_id):
+        config = cell_config(suite, next(c for c in cells(suite) if c.id == cell_id))
+        return make_config(config.head, **config.policy).loss
+
+    assert loss(adroit3, "adroit-door__BridgePolicy__seed0__policy.loss=l2") == "l2"
+    assert loss(adroit3, "adroit-door__DP3__seed0") == "l2"  # DP3's MSE, as everywhere
+    assert loss(cpu8, "door-open__BridgePolicy__seed0") == "l1"  # MetaWorld keeps the library's default
+    # the report reads the plan's cells: the untuned cell beside a tuned one (an older default) is left out
+    plan = tuned_plan(("door-open",), ("BridgePolicy", "DP3"), (0,), {"BridgePolicy": (("policy.loss", "l2"),)})
+    suite = Suite(name="t", tasks=("door-open",), methods=("BridgePolicy", "DP3"), seeds=(0,), plan=plan,
+                  tuning="BridgePolicy on L2")
+    (tmp_path / "res").mkdir()
+    for cell_id, method, rate in [("door-open__BridgePolicy__seed0", "BridgePolicy", 0.10),
+                                  ("door-open__BridgePolicy__seed0__policy.loss=l2", "BridgePolicy", 0.90),
+                                  ("door-open__DP3__seed0", "DP3", 0.50)]:
+        rec = {"suite": "t", "cell": cell_id, "sweep": {}, "task": "door-open", "method": method, "seed": 0,
+               "config": {"steps": 10, "eval": {"episodes": 20}}, "final_success_rate": rate,
+               "best5_success_rate": rate, "evaluations": []}
+        (tmp_path / "res" / f"{cell_id}.json").write_text(json.dumps(rec))
+    text = write_report(suite, tmp_path / "res", tmp_path / "results.md").read_text()
+    assert "Cells done: 2 of 2" in text and "- tuned on these tasks: BridgePolicy on L2;" in text
+    assert "| BridgePolicy (final) | 0.90 (n=1) | 0.90 |" in text

@@ -31,6 +31,28 @@ def test_forward_gives_a_finite_loss_whose_gradient_reaches_the_encoder_and_the_
         assert any(q.grad is not None and q.grad.abs().sum() > 0 for q in part.parameters()), type(part).__name__
 
 
+class _Zero(torch.nn.Module):
+    """A U-Net that predicts zeros: the loss is then the norm of the target itself."""
+
+    def forward(self, x, t, cond):
+        return torch.zeros_like(x)
+
+
+@pytest.mark.parametrize("head", ["diffusion", "regression"])
+def test_the_loss_norm_is_the_mean_absolute_or_squared_error_of_the_prediction(head):
+    action = torch.tensor([[[0.5, -1.0], [2.0, 0.0]]])  # (B, H, Da) = (1, 2, 2): |a| 3.5, a^2 5.25 over 4
+    losses = {}
+    for norm in ("l1", "l2"):
+        p = make_policy(head, state_dim=3, action_dim=2, horizon=2, n_action_steps=1, loss=norm,
+                        **({"prediction_type": "sample"} if head == "diffusion" else {}))
+        p.unet = _Zero()
+        losses[norm] = p.compute_loss(action, torch.zeros(1, 8), {})[0].item()
+    assert losses == {"l1": pytest.approx(0.875), "l2": pytest.approx(1.3125)}
+    assert make_config("diffusion").loss == "l2"  # DP3's MSE stays the default
+    with pytest.raises(ValueError, match="loss"):
+        make_config("diffusion", loss="huber")
+
+
 def test_bridge_loss_trains_the_aligner_through_z_obs_and_clip(batch):
     p = small_policy("bridge", alpha=0.0)  # L_DB alone: z_obs is not detached
     loss, metrics = p(batch)

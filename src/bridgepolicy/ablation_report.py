@@ -364,7 +364,7 @@ def against_dp3(axes: list[Axis], records: dict[str, dict[str, Any]]) -> list[Co
                 continue
             seen.add(key)
             partner = dp3_row.get(v.column, Variant("DP3", method="DP3"))
-            name = v.column if v.sweep else "default"
+            name = "default" if v.column == axis.default else v.column
             out.append(_contrast(axis, name, _variant_records(axis, v, records),
                                  _variant_records(axis, partner, records)))
     return out
@@ -440,7 +440,8 @@ def _fast_path_lean(f32: dict[str, Float32Pairs]) -> str:
 SUSPECTS = {
     "aligner": ("the freeze point, 33 of 2000 steps, inside the warmup", "Against freezing at 33 steps"),
     "loss-adroit": ("the L1 loss on Adroit, which gave up the arm's 4 action channels for the hand's 24 on the "
-                    "door and the hammer in the swept cells of [adroit.md](adroit.md)", "Against L1 on Adroit"),
+                    "door and the hammer in the swept cells of [adroit.md](adroit.md), and which L2 has replaced there",
+                    "Against L2, Adroit's default now"),
 }
 
 
@@ -481,8 +482,12 @@ def reading(axes: list[Axis], records: dict[str, dict[str, Any]], f32: dict[str,
     _, excluding = _excluding(trained, "over_tasks")
     better = [(c, est) for c, est in excluding if est[1] > 0]  # a setting worse than its default changes nothing
     lines.append("A default changes only where a setting beats it with an interval (with the seed spread) above 0; "
-                 + ("none does yet, so every default stands." if not better
+                 + ("none beats the defaults the tables have now." if not better
                     else f"these do: {_names(better)}. Every cell on this page ran on the defaults its tables name."))
+    changed = [a for a in axes if a.changed]
+    if changed:
+        lines += ["", "Changed so far: " + "; ".join(f"`ablate-{a.name}`'s default, {a.default}, was {a.changed}"
+                                                      for a in changed) + "."]
     return lines + [""]
 
 

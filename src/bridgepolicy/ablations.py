@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Any
 
-from bridgepolicy.bench import Cell, Suite, _cpu_protocol
+from bridgepolicy.bench import ADROIT_TUNED, Cell, Suite, _cpu_protocol
 
 # The tasks of the axes: where our BridgePolicy is furthest below the paper's (heads, fusion, aligner, cloud size);
 # two of the paper's MetaWorld alpha tasks (alpha, lambda-gamma, L1/L2, a_T input); Figure 3's MetaWorld tasks
@@ -50,6 +50,7 @@ class Axis:
     paper: str = ""  # where the paper has this axis
     eval_only: bool = False  # variants evaluate the default cells' policies instead of training
     of: str = ""  # the axis this one repeats on other tasks (its paper table is that axis's); "" for none
+    changed: str = ""  # where its default moved on this evidence: the one before, and what trains on the new one
 
     @property
     def base(self) -> str:
@@ -72,11 +73,25 @@ class Axis:
         return out
 
 
-def _on_adroit(axis: Axis) -> Axis:
-    """The axis on Adroit's door and pen with the same variants and seeds: a table of its own, so that a mean over
-    tasks never mixes the two benchmarks."""
+def _tuned(v: Variant) -> Variant:
+    """The variant on its method's settings tuned on Adroit (``bench.ADROIT_TUNED``), their values added to its
+    label (the default BridgePolicy column becomes ``l2``, concatenation ``concat_l2``)."""
+    values = ADROIT_TUNED.get(v.method, ())
+    if not values:
+        return v
+    return replace(v, sweep=v.sweep + values, label="_".join([*filter(None, [v.label]), *(str(x) for _, x in values)]))
+
+
+def _on_adroit(axis: Axis, **fields: Any) -> Axis:
+    """The axis on Adroit's door and pen with the same seeds and variants, each on Adroit's tuned settings
+    (``_tuned``), unless ``fields`` set them: a table of its own, so that a mean over tasks never mixes the two
+    benchmarks."""
+    tuned = ", ".join(f"{m} `{k}={v}`" for m, values in ADROIT_TUNED.items() for k, v in values)
+    fields = {"variants": tuple(_tuned(v) for v in axis.variants),
+              "question": f"{axis.question} Each method on its settings tuned on Adroit: {tuned} (`ADROIT_TUNED`).",
+              **fields}
     return replace(axis, name=f"{axis.name}-adroit", title=f"{axis.title}, on Adroit", tasks=ADROIT_ABLATION_TASKS,
-                   of=axis.name)
+                   of=axis.name, **fields)
 
 
 def _bridge(column: str, label: str, **values: Any) -> Variant:
@@ -157,9 +172,23 @@ _AXES: tuple[Axis, ...] = (
                for n in (1, 2, 5, 10, 20)),
          default="10", eval_only=True),
 )
-ON_ADROIT = ("heads", "fusion", "lam-gamma", "loss")  # the axes the paper ran on Adroit too
+# The axes the paper ran on Adroit too, with what their twins there set themselves. The L1/L2 axis is where
+# Adroit's tuned loss came from: BridgePolicy's default there is L2 since it beat L1 on these cells, and DP3 has the
+# matching sweep of its own loss (MSE, L2, against L1) as a second row.
+ON_ADROIT: dict[str, dict[str, Any]] = {
+    "heads": {}, "fusion": {}, "lam-gamma": {},
+    "loss": dict(
+        question="L1 (UniDB's choice, the paper's and the library's default) against L2, for the bridge's L_DB and, "
+                 "as the matching sweep, for the loss of DP3's head (its default: MSE, L2).",
+        variants=(*_per_method(("BridgePolicy",), [("L1", "", {}), ("L2", "l2", {"policy.loss": "l2"})]),
+                  *_per_method(("DP3",), [("L1", "l1", {"policy.loss": "l1"}), ("L2", "", {})])),
+        default="L2",
+        changed="L1 for BridgePolicy, the library's default and the paper's, until this table put L2 above it; "
+                "Adroit's cells train BridgePolicy on L2 since (`bench.ADROIT_TUNED`), MetaWorld's stay on L1"),
+}
 # each axis, followed by its Adroit twin where it has one
-AXES: tuple[Axis, ...] = tuple(x for a in _AXES for x in ((a, _on_adroit(a)) if a.name in ON_ADROIT else (a,)))
+AXES: tuple[Axis, ...] = tuple(x for a in _AXES for x in ((a, _on_adroit(a, **ON_ADROIT[a.name]))
+                                                           if a.name in ON_ADROIT else (a,)))
 
 DECISIVE = ("heads", "fusion", "aligner")  # run first: these decide the diagnosis
 

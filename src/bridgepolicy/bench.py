@@ -57,6 +57,32 @@ def is_data_key(key: str) -> bool:
     return key in DATA_KEYS or key.startswith(ENV_PREFIX)
 
 
+@dataclass(frozen=True)
+class Cell:
+    task: str
+    method: str
+    seed: int
+    sweep: tuple[tuple[str, Any], ...] = ()
+    label: str = ""  # names the sweep in the id (``pick-place__BridgePolicy__seed0__concat``); default: k=v
+    eval_only: bool = False  # evaluates the trained policy of ``source`` with the sweep's policy values
+
+    @property
+    def id(self) -> str:
+        if self.label:
+            return f"{self.base_id}__{self.label}"
+        return self.base_id + "".join(f"__{k}={v}" for k, v in self.sweep)
+
+    @property
+    def source(self) -> "Cell":
+        """The trained cell an evaluation-only cell evaluates (the same task, method and seed, unswept)."""
+        return Cell(self.task, self.method, self.seed)
+
+    @property
+    def base_id(self) -> str:
+        """The id without the sweep's values: the suite's cell that this one varies."""
+        return f"{self.task}__{self.method.replace(' ', '_')}__seed{self.seed}"
+
+
 @dataclass
 class Suite:
     name: str
@@ -71,6 +97,7 @@ class Suite:
     kind: str = "table"  # "table": the paper's per-task tables; "curve": success against training steps;
     # "ablation": the axes of bridgepolicy.ablations
     budget_note: str = ""  # where the report points for the reason behind the budget
+    tuning: str = ""  # for the report: the settings of its plan tuned on its tasks, and why
     plan: tuple["Cell", ...] = ()  # the cells, when they are not tasks x methods x seeds
     folder: str = ""  # results/FOLDER and runs/FOLDER (default: the name); suites that share cells share one
     axes: tuple = ()  # an ablation suite's report: the axes (bridgepolicy.ablations.Axis) it has a table for
@@ -108,6 +135,17 @@ def _curve(name: str, task: str, steps: int, description: str, methods: tuple[st
 CPU8_TASKS = ("door-open", "dial-turn", "coffee-pull", "sweep-into", "assembly", "pick-place", "stick-pull",
               "pick-place-wall")
 ADROIT_TASKS = ("adroit-hammer", "adroit-door", "adroit-pen")  # the paper's order
+# Settings tuned on Adroit's own tasks, as sweeps by method: BridgePolicy's L_DB in L2 instead of the paper's L1,
+# the one setting of the ablations that beats its default outside the seed spread (the L1/L2 axis on Adroit's door
+# and pen, docs/ablations.md, where DP3 had the matching sweep of its own loss). Adroit's table and ablations train
+# with them, and their cell ids name them; MetaWorld's keep the library's defaults.
+ADROIT_TUNED: dict[str, tuple[tuple[str, Any], ...]] = {"BridgePolicy": (("policy.loss", "l2"),)}
+
+
+def tuned_plan(tasks: tuple[str, ...], methods: tuple[str, ...], seeds: tuple[int, ...],
+               tuned: dict[str, tuple[tuple[str, Any], ...]]) -> tuple[Cell, ...]:
+    """tasks x methods x seeds, seed-major as ``cells`` makes them, each method's cells on its ``tuned`` sweep."""
+    return tuple(Cell(t, m, s, tuned.get(m, ())) for s in seeds for t in tasks for m in methods)
 
 
 SUITES: dict[str, Suite] = {
@@ -149,6 +187,7 @@ SUITES: dict[str, Suite] = {
         tasks=ADROIT_TASKS,
         methods=TABLE1_METHODS,
         seeds=(0, 1, 2),
+        plan=tuned_plan(ADROIT_TASKS, TABLE1_METHODS, (0, 1, 2), ADROIT_TUNED),
         # float32 as cpu8, not the fast path: the fast path's gain needs bf16 units, and without them it is 3.6x
         # slower than float32 (docs/performance.md); no adroit3 cell had run when this was chosen
         train=_cpu_protocol(2000, eval_every=1000, fast=False),
@@ -156,6 +195,10 @@ SUITES: dict[str, Suite] = {
                     "made here: the door's and the hammer's scripts, the pen's PPO policy; 2000 steps, batch 64, 256 "
                     "points, float32, 20 evaluation episodes at step 1000 and at the end), for door, hammer and pen.",
         budget_note="the experts behind the demonstrations, and their success rates: [adroit.md](adroit.md)",
+        tuning="BridgePolicy trains with the L2 loss (`policy.loss=l2`, which its cells' ids name), not the "
+               "paper's L1 (`ADROIT_TUNED`): on the door and the pen, L2 beat L1 outside the seed spread in the L1/L2 "
+               "ablation, where DP3 had the matching sweep of its loss ([ablations.md](ablations.md)); BridgePolicy's "
+               "cells on L1, the table's until then, stay in the results folder (and git history) beside them",
     ),
     "smoke": Suite(
         name="smoke",
@@ -184,32 +227,6 @@ def get_suite(name: str) -> Suite:
     if name not in suites:
         raise ValueError(f"unknown suite {name!r}; expected one of {sorted(suites)}")
     return suites[name]
-
-
-@dataclass(frozen=True)
-class Cell:
-    task: str
-    method: str
-    seed: int
-    sweep: tuple[tuple[str, Any], ...] = ()
-    label: str = ""  # names the sweep in the id (``pick-place__BridgePolicy__seed0__concat``); default: k=v
-    eval_only: bool = False  # evaluates the trained policy of ``source`` with the sweep's policy values
-
-    @property
-    def id(self) -> str:
-        if self.label:
-            return f"{self.base_id}__{self.label}"
-        return self.base_id + "".join(f"__{k}={v}" for k, v in self.sweep)
-
-    @property
-    def source(self) -> "Cell":
-        """The trained cell an evaluation-only cell evaluates (the same task, method and seed, unswept)."""
-        return Cell(self.task, self.method, self.seed)
-
-    @property
-    def base_id(self) -> str:
-        """The id without the sweep's values: the suite's cell that this one varies."""
-        return f"{self.task}__{self.method.replace(' ', '_')}__seed{self.seed}"
 
 
 def cells(suite: Suite, sweep: dict[str, list[Any]] | None = None) -> list[Cell]:

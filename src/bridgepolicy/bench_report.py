@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from bridgepolicy.bench import CellCosts, Suite, load_results
+from bridgepolicy.bench import cells as suite_cells
 from bridgepolicy.envs import registry
 from bridgepolicy.envs.tasks import DIFFICULTY
 from bridgepolicy.viz import figure
@@ -102,12 +103,13 @@ def fmt_seeds(values: list[float]) -> str:
 
 
 def merged_results(suite: Suite, results_dirs: list[Path]) -> list[dict[str, Any]]:
-    """The suite's (unswept) records from several folders, e.g. one per machine; a cell found in more
-    than one folder counts once (the first folder wins)."""
+    """The records of the suite's cells (not of a sweep beside them, ``bench --sweep``) from several folders, e.g.
+    one per machine; a cell found in more than one folder counts once (the first folder wins)."""
+    ids = {c.id for c in suite_cells(suite)}
     seen: dict[str, dict[str, Any]] = {}
     for d in results_dirs:
         for r in load_results(d):
-            if r["suite"] == suite.name and not r["sweep"]:
+            if r["suite"] == suite.name and r["cell"] in ids:
                 seen.setdefault(r["cell"], r)
     return list(seen.values())
 
@@ -254,6 +256,7 @@ def _protocol(suite: Suite, records: list[dict[str, Any]]) -> list[str]:
            "preset ([heads.md](heads.md));"] if {"DP", "VITA"} & set(suite.methods) else []),
         f"- evaluation: {episodes}; **final** is the last checkpoint's success, "
         "**best** the mean of the best (up to 5) evaluations during training (the paper's best-5; optimistic);",
+        *([f"- tuned on these tasks: {suite.tuning};"] if suite.tuning else []),
         *compute_cost(suite, records),
         *TEXT["protocol_tail"],
         *([f"- {suite.budget_note}."] if suite.budget_note else []),

@@ -214,7 +214,7 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
 def _eval(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from bridgepolicy.configs import from_dict, parse_assignments
+    from bridgepolicy.configs import parse_assignments
     from bridgepolicy.data.dataset import load_dataset
     from bridgepolicy.envs import registry
     from bridgepolicy.evaluate import env_config_for, evaluate

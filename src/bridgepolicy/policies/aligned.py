@@ -96,6 +96,7 @@ class PriorAsCondition(AlignerMixin):
 @dataclass
 class AlignedDiffusionConfig(DiffusionConfig, AlignedConfig):
     LIMITS: ClassVar[dict[str, Range]] = {**DiffusionConfig.LIMITS, **AlignedConfig.LIMITS}
+    CHOICES: ClassVar[dict[str, tuple]] = {**DiffusionConfig.CHOICES, **AlignedConfig.CHOICES}
 
 
 class AlignedDiffusionPolicy(PriorAsCondition, DiffusionPolicy):

@@ -31,6 +31,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
+import torch.nn.functional as F
 from torch import nn
 
 from bridgepolicy.configs import Range, from_dict, read_json, to_dict, validate
@@ -46,6 +47,7 @@ CONFIG_NAME, WEIGHTS_NAME = "config.json", "model.safetensors"
 class NonFiniteActionError(RuntimeError):
     """A policy computed NaN or inf actions; they are never returned."""
 FEW_POINTS_POLICIES = ("resample", "error")
+LOSS_NORMS = ("l1", "l2")  # the regression-style losses a head offers
 
 
 @dataclass
@@ -391,6 +393,11 @@ def load_policy(directory: str | os.PathLike, map_location: str | torch.device =
 
 def policy_types() -> list[str]:
     return sorted(_REGISTRY)
+
+
+def norm_loss(norm: str, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The mean absolute ("l1") or squared ("l2") error of ``pred`` against ``target`` (``LOSS_NORMS``)."""
+    return F.l1_loss(pred, target) if norm == "l1" else F.mse_loss(pred, target)
 
 
 def _as_tensor(obs: dict[str, Any], key: str, device: torch.device) -> torch.Tensor:

@@ -7,12 +7,11 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
-import torch.nn.functional as F
 
 from bridgepolicy import unidb
 from bridgepolicy.configs import Range
 from bridgepolicy.policies.aligned import AlignedConfig, AlignerMixin
-from bridgepolicy.policies.base import Policy
+from bridgepolicy.policies.base import LOSS_NORMS, Policy, norm_loss
 
 
 @dataclass
@@ -26,7 +25,7 @@ class BridgeConfig(AlignedConfig):
     # Feed a_T to the U-Net as extra input channels (literal a_theta(a_t, a_T, t)) besides FiLM.
     aT_as_input: bool = False
 
-    CHOICES: ClassVar[dict[str, tuple]] = {**AlignedConfig.CHOICES, "loss": ("l1", "l2")}
+    CHOICES: ClassVar[dict[str, tuple]] = {**AlignedConfig.CHOICES, "loss": LOSS_NORMS}
     LIMITS: ClassVar[dict[str, Range]] = {
         **AlignedConfig.LIMITS, "T": Range(1), "lam": Range(0, open_low=True), "gamma": Range(0, open_low=True),
         "eps": Range(0, open_low=True), "nfe": Range(1),
@@ -56,7 +55,7 @@ class BridgePolicy(AlignerMixin, Policy):
         t = torch.randint(1, c.T + 1, (B,), device=action.device)
         a_t = unidb.q_sample(action, z_obs, t, torch.randn_like(action), self.schedule)
         a0_hat = self.a_theta(a_t, z_obs, t, cond)
-        l_db = F.l1_loss(a0_hat, action) if c.loss == "l1" else F.mse_loss(a0_hat, action)
+        l_db = norm_loss(c.loss, a0_hat, action)
         return self.with_alignment(l_db, {"loss_db": l_db.detach()}, action, z_obs)
 
     def generate(self, cond, obs, generator):

@@ -1,4 +1,5 @@
-"""DP3's head: DDIM diffusion from Gaussian noise, predicting the clean sample, MSE loss.
+"""DP3's head: DDIM diffusion from Gaussian noise, predicting the clean sample, MSE loss (``loss="l1"``: mean
+absolute error, the matching knob of the bridge's L1/L2 ablation).
 
 Uses the schedulers of ``diffusers``; DP3's configuration is the default.
 """
@@ -10,11 +11,10 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
-import torch.nn.functional as F
 from diffusers import DDIMScheduler
 
 from bridgepolicy.configs import Range
-from bridgepolicy.policies.base import Policy, PolicyConfig
+from bridgepolicy.policies.base import LOSS_NORMS, Policy, PolicyConfig, norm_loss
 
 
 @dataclass
@@ -24,7 +24,9 @@ class DiffusionConfig(PolicyConfig):
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample: bool = True
     prediction_type: str = "sample"
+    loss: str = "l2"  # of the prediction against its target: "l2" (DP3's MSE) or "l1"
 
+    CHOICES: ClassVar[dict[str, tuple]] = {**PolicyConfig.CHOICES, "loss": LOSS_NORMS}
     LIMITS: ClassVar[dict[str, Range]] = {**PolicyConfig.LIMITS, "num_train_timesteps": Range(1),
                                           "num_inference_steps": Range(1)}
 
@@ -52,7 +54,7 @@ class DiffusionPolicy(Policy):
         target = {"sample": action, "epsilon": noise}.get(self.config.prediction_type)
         if target is None:
             target = self.noise_scheduler.get_velocity(action, noise, t)
-        loss = F.mse_loss(pred, target)
+        loss = norm_loss(self.config.loss, pred, target)
         return loss, {"loss": loss.detach()}
 
     def generate(self, cond, obs, generator):

@@ -6,16 +6,15 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
-import torch.nn.functional as F
 
-from bridgepolicy.policies.base import Policy, PolicyConfig
+from bridgepolicy.policies.base import LOSS_NORMS, Policy, PolicyConfig, norm_loss
 
 
 @dataclass
 class RegressionConfig(PolicyConfig):
     loss: str = "l2"  # "l1" or "l2"
 
-    CHOICES: ClassVar[dict[str, tuple]] = {**PolicyConfig.CHOICES, "loss": ("l1", "l2")}
+    CHOICES: ClassVar[dict[str, tuple]] = {**PolicyConfig.CHOICES, "loss": LOSS_NORMS}
 
 
 class RegressionPolicy(Policy):
@@ -30,7 +29,7 @@ class RegressionPolicy(Policy):
 
     def compute_loss(self, action, cond, obs):
         pred = self._predict(cond)
-        loss = F.l1_loss(pred, action) if self.config.loss == "l1" else F.mse_loss(pred, action)
+        loss = norm_loss(self.config.loss, pred, action)
         return loss, {"loss": loss.detach()}
 
     def generate(self, cond, obs, generator):

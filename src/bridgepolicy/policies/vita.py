@@ -26,7 +26,7 @@ from bridgepolicy.configs import Range
 from bridgepolicy.consistency_fm import sample_euler
 from bridgepolicy.flow_matching import cfm_loss, ot_permutation
 from bridgepolicy.networks.vita import ActionDecoder, ActionEncoder, FlowNet
-from bridgepolicy.policies.base import Policy, PolicyConfig
+from bridgepolicy.policies.base import LOSS_NORMS, Policy, PolicyConfig, norm_loss
 
 
 @dataclass
@@ -55,7 +55,7 @@ class VitaConfig(PolicyConfig):
     recon_loss: str = "l1"
     """The loss of the two reconstruction terms: "l1" (VITA's choice) or "l2"."""
 
-    CHOICES: ClassVar[dict[str, tuple]] = {**PolicyConfig.CHOICES, "recon_loss": ("l1", "l2")}
+    CHOICES: ClassVar[dict[str, tuple]] = {**PolicyConfig.CHOICES, "recon_loss": LOSS_NORMS}
     LIMITS: ClassVar[dict[str, Range]] = {
         **PolicyConfig.LIMITS, "width": Range(4), "flow_layers": Range(1), "mlp_ratio": Range(0, open_low=True),
         "ae_layers": Range(1), "num_inference_steps": Range(1), "consistency_weight": Range(0),
@@ -82,7 +82,7 @@ class VitaPolicy(Policy):
         self.flow_net = FlowNet(D, hidden=D, layers=c.flow_layers, mlp_ratio=c.mlp_ratio, time_dim=max(4, 2 * (D // 4)))
 
     def _recon(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return F.l1_loss(pred, target) if self.config.recon_loss == "l1" else F.mse_loss(pred, target)
+        return norm_loss(self.config.recon_loss, pred, target)
 
     def compute_loss(self, action, cond, obs):
         c = self.config
