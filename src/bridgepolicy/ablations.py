@@ -79,7 +79,8 @@ def _tuned(v: Variant) -> Variant:
     values = ADROIT_TUNED.get(v.method, ())
     if not values:
         return v
-    return replace(v, sweep=v.sweep + values, label="_".join([*filter(None, [v.label]), *(str(x) for _, x in values)]))
+    parts = (v.label, *(str(value) for _, value in values))
+    return replace(v, sweep=v.sweep + values, label="_".join(p for p in parts if p))
 
 
 def _on_adroit(axis: Axis, **fields: Any) -> Axis:
