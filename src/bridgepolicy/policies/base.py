@@ -30,8 +30,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
 from torch import nn
 
 from bridgepolicy.configs import Range, from_dict, read_json, to_dict, validate
