@@ -316,7 +316,7 @@ def test_the_difference_over_tasks_counts_the_spread_between_seeds():
 
 
 def test_a_table_on_tuned_settings_trains_and_reports_its_tuned_cells_not_the_untuned_beside_them(tmp_path):
-    from bridgepolicy.bench import Suite, cell_config, tuned_plan
+    from bridgepolicy.bench import Suite, cell_config
     from bridgepolicy.bench_report import write_report
     from bridgepolicy.policies import make_config
 
@@ -333,9 +333,8 @@ def test_a_table_on_tuned_settings_trains_and_reports_its_tuned_cells_not_the_un
     assert loss(adroit3, "adroit-door__DP3__seed0") == "l2"  # DP3's MSE, as everywhere
     assert loss(cpu8, "door-open__BridgePolicy__seed0") == "l1"  # MetaWorld keeps the library's default
     # the report reads the plan's cells: the untuned cell beside a tuned one (an older default) is left out
-    plan = tuned_plan(("door-open",), ("BridgePolicy", "DP3"), (0,), {"BridgePolicy": (("policy.loss", "l2"),)})
-    suite = Suite(name="t", tasks=("door-open",), methods=("BridgePolicy", "DP3"), seeds=(0,), plan=plan,
-                  tuning="BridgePolicy on L2")
+    suite = Suite(name="t", tasks=("door-open",), methods=("BridgePolicy", "DP3"), seeds=(0,),
+                  tuned={"BridgePolicy": (("policy.loss", "l2"),)}, tuning="BridgePolicy on L2")
     (tmp_path / "res").mkdir()
     for cell_id, method, rate in [("door-open__BridgePolicy__seed0", "BridgePolicy", 0.10),
                                   ("door-open__BridgePolicy__seed0__policy.loss=l2", "BridgePolicy", 0.90),

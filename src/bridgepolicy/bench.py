@@ -97,7 +97,8 @@ class Suite:
     kind: str = "table"  # "table": the paper's per-task tables; "curve": success against training steps;
     # "ablation": the axes of bridgepolicy.ablations
     budget_note: str = ""  # where the report points for the reason behind the budget
-    tuning: str = ""  # for the report: the settings of its plan tuned on its tasks, and why
+    tuned: dict = field(default_factory=dict)  # method -> the sweep its cells train on (``ADROIT_TUNED``)
+    tuning: str = ""  # for the report: the settings tuned on its tasks, and why
     plan: tuple["Cell", ...] = ()  # the cells, when they are not tasks x methods x seeds
     folder: str = ""  # results/FOLDER and runs/FOLDER (default: the name); suites that share cells share one
     axes: tuple = ()  # an ablation suite's report: the axes (bridgepolicy.ablations.Axis) it has a table for
@@ -142,11 +143,6 @@ ADROIT_TASKS = ("adroit-hammer", "adroit-door", "adroit-pen")  # the paper's ord
 ADROIT_TUNED: dict[str, tuple[tuple[str, Any], ...]] = {"BridgePolicy": (("policy.loss", "l2"),)}
 
 
-def tuned_plan(tasks: tuple[str, ...], methods: tuple[str, ...], seeds: tuple[int, ...],
-               tuned: dict[str, tuple[tuple[str, Any], ...]]) -> tuple[Cell, ...]:
-    """tasks x methods x seeds, seed-major as ``cells`` makes them, each method's cells on its ``tuned`` sweep."""
-    return tuple(Cell(t, m, s, tuned.get(m, ())) for s in seeds for t in tasks for m in methods)
-
 
 SUITES: dict[str, Suite] = {
     "cpu8": Suite(
@@ -187,7 +183,7 @@ SUITES: dict[str, Suite] = {
         tasks=ADROIT_TASKS,
         methods=TABLE1_METHODS,
         seeds=(0, 1, 2),
-        plan=tuned_plan(ADROIT_TASKS, TABLE1_METHODS, (0, 1, 2), ADROIT_TUNED),
+        tuned=ADROIT_TUNED,
         # float32 as cpu8, not the fast path: the fast path's gain needs bf16 units, and without them it is 3.6x
         # slower than float32 (docs/performance.md); no adroit3 cell had run when this was chosen
         train=_cpu_protocol(2000, eval_every=1000, fast=False),
@@ -231,11 +227,13 @@ def get_suite(name: str) -> Suite:
 
 def cells(suite: Suite, sweep: dict[str, list[Any]] | None = None) -> list[Cell]:
     """Every cell of a suite: its ``plan``, or tasks x methods x seeds seed-major (a partial run holds whole
-    comparisons of the first seeds); ``sweep`` crosses them with config values."""
+    comparisons of the first seeds), each method on its ``tuned`` sweep; ``sweep`` crosses them with config
+    values."""
     grid: list[tuple[tuple[str, Any], ...]] = [()]
     for key, values in (sweep or {}).items():
         grid = [g + ((key, v),) for g in grid for v in values]
-    base = list(suite.plan) or [Cell(t, m, s) for s in suite.seeds for t in suite.tasks for m in suite.methods]
+    base = list(suite.plan) or [Cell(t, m, s, suite.tuned.get(m, ())) for s in suite.seeds for t in suite.tasks
+                                for m in suite.methods]
     return [dataclasses.replace(c, sweep=c.sweep + g, label="__".join([c.label, *(f"{k}={v}" for k, v in g)])
                                 if c.label else "") for c in base for g in grid]
 
