@@ -143,7 +143,6 @@ ADROIT_TASKS = ("adroit-hammer", "adroit-door", "adroit-pen")  # the paper's ord
 ADROIT_TUNED: dict[str, tuple[tuple[str, Any], ...]] = {"BridgePolicy": (("policy.loss", "l2"),)}
 
 
-
 SUITES: dict[str, Suite] = {
     "cpu8": Suite(
         name="cpu8",
