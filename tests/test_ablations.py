@@ -9,7 +9,7 @@ import torch
 from bridgepolicy.ablations import AXES, SUITES, Axis, Variant, axes_suite, get_axis
 from bridgepolicy.bench import SUITES as BENCH_SUITES
 from bridgepolicy.bench import (
-    cell_data, cell_overrides, cells, check_configs, get_suite, only, result_path, run_suite, suite_status,
+    cell_data, cell_env, cell_overrides, cells, check_configs, get_suite, only, result_path, run_suite, suite_status,
 )
 from bridgepolicy.bench_report import write_report
 from bridgepolicy.cli import _bench_list
@@ -20,14 +20,14 @@ def test_the_ablation_plan_runs_each_shared_cell_once_and_the_decisive_axes_firs
     suite = get_suite("ablations")
     plan = cells(suite)
     ids = [c.id for c in plan]
-    assert len(ids) == len(set(ids)) == 303
+    assert len(ids) == len(set(ids)) == 315
     assert sum(c.eval_only for c in plan) == 72  # NFE: 3 tasks x 3 seeds x 2 methods x 4 values besides 10
-    assert sum(len(a.cells()) for a in AXES) == 389  # so 86 cells are shared between axes
+    assert sum(len(a.cells()) for a in AXES) == 413  # so 98 cells are shared between axes
     # the Adroit twins (door and pen) of the four axes the paper ran on them: 24 + 6 + 20 + 8 cells of their own
     assert sum(c.task.startswith("adroit-") for c in plan) == 58
-    # the default BridgePolicy cell of pick-place-wall, seed 0, stands in nine axes (all but demos) and runs once
+    # the default BridgePolicy cell of pick-place-wall, seed 0, stands in ten axes (all but demos) and runs once
     default = "pick-place-wall__BridgePolicy__seed0"
-    assert sum(default in {c.id for c in a.cells()} for a in AXES) == 9 and ids.count(default) == 1
+    assert sum(default in {c.id for c in a.cells()} for a in AXES) == 10 and ids.count(default) == 1
     # the decisive axes (heads, fusion, aligner) first, their MetaWorld cells seed by seed across the three, then
     # the Adroit twins' cells seed by seed; NFE last
     decisive = {c.id for name in ("heads", "fusion", "aligner", "heads-adroit", "fusion-adroit")
@@ -40,7 +40,7 @@ def test_the_ablation_plan_runs_each_shared_cell_once_and_the_decisive_axes_firs
     assert all(c.eval_only for c in plan[-72:])
     every_view = {c.id for name, s in SUITES.items() if name != "ablations" for c in cells(s)}
     assert every_view == set(ids) and {s.results_folder for s in SUITES.values()} == {"ablations"}
-    assert len(check_configs(suite, plan)) == 303  # every cell's config is valid
+    assert len(check_configs(suite, plan)) == 315  # every cell's config is valid
     # a default cell's id names that cell only, not the variants that extend it
     assert [c.id for c in only(plan, [default])] == [default]
 
@@ -58,6 +58,10 @@ def test_a_variant_sets_only_what_its_column_names():
     assert cell_data(suite, demos) == (20, 256) and "episodes" not in cell_overrides(suite, demos)
     assert cell_data(suite, by_id["pick-place__DP3__seed0__points512"]) == (10, 512)
     assert cell_overrides(suite, by_id["coffee-pull__DP3+aligner__seed2"])["head"] == "diffusion-aligned"
+    # the goal marker is a field of the environment the demonstrations are collected (and the policy evaluated) in
+    shown = by_id["pick-place__DP3__seed1__goal_shown"]
+    assert cell_env(shown) == {"hide_sites": False} and cell_data(suite, shown) == (10, 256)
+    assert cell_overrides(suite, shown) == cell_overrides(suite, by_id["pick-place__DP3__seed1"])
     assert cell_overrides(suite, by_id["adroit-door__BridgePolicy__seed1__l2"])["policy"] == {"loss": "l2"}
     assert cell_overrides(suite, by_id["adroit-pen__DP3__seed1__l1"])["policy"] == {"loss": "l1"}  # DP3's sweep
     assert base["precision"] == "bf16-encoders" and base["threads"] == 1  # the fast path

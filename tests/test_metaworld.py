@@ -97,6 +97,29 @@ def test_the_expert_solves_the_task_within_the_episode(env):
     assert info["success"] and t < 150  # measured: 93 steps for seed 0
 
 
+def test_the_goal_marker_is_in_the_cloud_from_the_first_frame_only_when_sites_are_shown():
+    # pick-place-wall's goal is a sphere site of radius 2 cm; the default cloud leaves it out (measured: the
+    # nearest point 21 cm from the goal at this seed), a cloud with sites shown has its surface (2.0 cm), at this
+    # episode's goal already in the first frame, and every frame after
+    def nearest_to_goal(obs, env):
+        return float(np.linalg.norm(obs["point_cloud"] - env.env._target_pos, axis=1).min())
+
+    hidden, shown = make_env("pick-place-wall", n_points=256), make_env("pick-place-wall", n_points=256,
+                                                                       hide_sites=False)
+    try:
+        for seed in (100011, 100005):  # the second reset must not draw the first episode's goal
+            obs_h, _ = hidden.reset(seed=seed)
+            obs_s, _ = shown.reset(seed=seed)
+            assert np.allclose(hidden.env._target_pos, shown.env._target_pos)
+            assert nearest_to_goal(obs_h, hidden) > 0.1
+            assert 0.015 < nearest_to_goal(obs_s, shown) < 0.025
+            obs_s, *_ = shown.step(np.zeros(4))
+            assert 0.015 < nearest_to_goal(obs_s, shown) < 0.025
+    finally:
+        hidden.close()
+        shown.close()
+
+
 def test_a_crop_that_keeps_too_few_points_is_resampled_with_a_warning_or_refused():
     tiny = dict(crop_low=(-0.05, 0.55, 0.10), crop_high=(0.05, 0.65, 0.20))  # a 10 cm box around the gripper
     env = make_env("drawer-open", **tiny)

@@ -20,9 +20,10 @@ from typing import Any
 
 from bridgepolicy.bench import ADROIT_TUNED, Cell, Suite, _cpu_protocol
 
-# The tasks of the axes: where our BridgePolicy is furthest below the paper's (heads, fusion, aligner, cloud size);
-# two of the paper's MetaWorld alpha tasks (alpha, lambda-gamma, L1/L2, a_T input); Figure 3's MetaWorld tasks
-# (demonstrations); and Adroit's door and pen, where the paper ran the heads, the fusion, lambda-gamma and L1/L2.
+# The tasks of the axes: where our BridgePolicy is furthest below the paper's (heads, fusion, aligner, cloud size,
+# goal marker); two of the paper's MetaWorld alpha tasks (alpha, lambda-gamma, L1/L2, a_T input); Figure 3's
+# MetaWorld tasks (demonstrations); and Adroit's door and pen, where the paper ran the heads, the fusion,
+# lambda-gamma and L1/L2.
 DIAGNOSIS_TASKS = ("coffee-pull", "pick-place", "pick-place-wall")
 ALPHA_TASKS = ("coffee-push", "pick-place-wall")
 DEMO_TASKS = ("handle-pull-side", "pick-place", "stick-pull")
@@ -164,6 +165,15 @@ _AXES: tuple[Axis, ...] = (
          DIAGNOSIS_TASKS, (0, 1),
          _per_method(("BridgePolicy", "DP3"), [("256", "", {}), ("512", "points512", {"n_points": 512})]),
          default="256"),
+    Axis("goal-marker", "The goal marker in the cloud",
+         "The three tasks place the object at a goal drawn at random that nothing in the scene shows but "
+         "MetaWorld's marker sphere, which our clouds leave out (`hide_sites`) and DP3's renderer, on MuJoCo's "
+         "default visual options, would draw (read from its code, not run). How much of their success does the "
+         "hidden goal cost?",
+         DIAGNOSIS_TASKS, (0, 1),
+         _per_method(("BridgePolicy", "DP3"), [("hidden", "", {}),
+                                              ("shown", "goal_shown", {"env.hide_sites": False})]),
+         default="hidden"),
     Axis("nfe", "Sampling steps (evaluation only)",
          "How does success change with the number of sampling steps, for the bridge and for DDIM? The cells "
          "evaluate the default cells' final policies on the same episodes; 10 is the default cell itself.",

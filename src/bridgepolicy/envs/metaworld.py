@@ -50,7 +50,7 @@ class MetaWorldConfig:
     # (H, W) of the `image` (render_image), box-filtered from the render (Diffusion Policy: 84 x 84); None: as rendered
     rgb_size: tuple[int, int] | None = None
     render_depth: bool = False
-    hide_sites: bool = True  # goal and target markers are not part of the scene a camera would see
+    hide_sites: bool = True  # goal and target markers are not part of the scene a camera would see (DP3 draws them)
     max_episode_steps: int = 200  # DP3's episode length for MetaWorld
 
     LIMITS: ClassVar[dict[str, Range]] = {"n_points": Range(1), "max_episode_steps": Range(1)}
@@ -92,6 +92,12 @@ class MetaWorldPointCloudEnv(CameraCloud, gym.Env):
         if seed is not None:
             self.env.seed(int(seed))
         self.raw_obs, info = self.env.reset()
+        if not self.config.hide_sites:
+            # MetaWorld moves the goal marker in the model (site_pos) after its last forward pass; without one
+            # the first frame draws it where the previous episode's goal was.
+            import mujoco
+
+            mujoco.mj_forward(self.env.model, self.env.data)
         self._t = 0
         return self._observe(), {**info, "success": False}
 
