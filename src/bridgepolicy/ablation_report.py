@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from bridgepolicy.ablations import Axis, Variant
-from bridgepolicy.bench import Cell, Suite, cell_config, load_results
+from bridgepolicy.bench import Cell, Suite, cell_config, cell_env, load_results
 from bridgepolicy.bench_report import (
     compute_cost, dataset_fingerprints, difference_interval, evaluation_words, fmt_seeds, seed_spread_difference,
     paper_ablations, pooled_successes, table_row, write_page,
@@ -510,8 +510,11 @@ def write_ablation_report(suite: Suite, results_dirs: list[Path], out_md: Path) 
     known = set(plan)
     mine = [r for cid, r in records.items() if cid in known]
     _, episodes = evaluation_words(suite)
+    # the shared sets: not those of a variant that collects its own (more or fewer episodes or points, or another
+    # environment: the goal marker shown)
     fingerprints = dataset_fingerprints([r for r in mine if r["dataset"]["episodes"] == suite.episodes
-                                         and r["dataset"]["n_points"] == suite.n_points])
+                                         and r["dataset"]["n_points"] == suite.n_points
+                                         and not cell_env(plan[r["cell"]])])
     trained = [r for r in mine if not r.get("evaluates")]
     lines = [
         "# Ablations: which part of BridgePolicy carries its gain", "",
@@ -521,7 +524,8 @@ def write_ablation_report(suite: Suite, results_dirs: list[Path], out_md: Path) 
         "`bridgepolicy bench-report --suite ablations`; a table with cells missing says how many it holds.", "",
         "## Protocol", "",
         f"- demonstrations: {suite.episodes} expert episodes per task (seeds from 0), {suite.n_points} points, "
-        "shared by every variant and seed but where the axis varies them (demonstrations, points);",
+        "shared by every variant and seed but where the axis varies them (demonstrations, points, the goal "
+        "marker);",
         *(["- demonstration fingerprints of those sets: " + ", ".join(f"{t} `{fp}`" for t, fp in fingerprints.items())
            + ";"] if fingerprints else []),
         f"- training: preset `{suite.preset}` with {json.dumps(suite.train)}: the same for every variant; a "
