@@ -500,6 +500,14 @@ def load_ablation_records(results_dirs: list[Path]) -> dict[str, dict[str, Any]]
     return seen
 
 
+def shared_datasets(suite: Suite, records: list[dict[str, Any]], plan: dict[str, Cell]) -> dict[str, str]:
+    """Each task's fingerprint of the demonstrations its variants share, from the records of ``plan``'s cells: not
+    those of a variant that collects its own (more or fewer episodes or points, or in another environment: the
+    goal marker shown). Shared cells of one task on different sets are an error (``dataset_fingerprints``)."""
+    return dataset_fingerprints([r for r in records if r["dataset"]["episodes"] == suite.episodes
+                                 and r["dataset"]["n_points"] == suite.n_points and not cell_env(plan[r["cell"]])])
+
+
 def write_ablation_report(suite: Suite, results_dirs: list[Path], out_md: Path) -> Path:
     """docs/ablations.md: a table for each of the suite's ``axes`` (every axis, for the registered suites: they
     share their cells), and, where a ``cpu8`` folder stands beside the first results folder, the default cells
@@ -510,11 +518,7 @@ def write_ablation_report(suite: Suite, results_dirs: list[Path], out_md: Path) 
     known = set(plan)
     mine = [r for cid, r in records.items() if cid in known]
     _, episodes = evaluation_words(suite)
-    # the shared sets: not those of a variant that collects its own (more or fewer episodes or points, or another
-    # environment: the goal marker shown)
-    fingerprints = dataset_fingerprints([r for r in mine if r["dataset"]["episodes"] == suite.episodes
-                                         and r["dataset"]["n_points"] == suite.n_points
-                                         and not cell_env(plan[r["cell"]])])
+    fingerprints = shared_datasets(suite, mine, plan)
     trained = [r for r in mine if not r.get("evaluates")]
     lines = [
         "# Ablations: which part of BridgePolicy carries its gain", "",
