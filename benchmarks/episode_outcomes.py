@@ -27,31 +27,26 @@ def outcomes(runs: Path, task: str, match: str | None = None) -> tuple[list[str]
         name = path.parent.parent.name
         if match and not re.search(match, name):
             continue
-        episodes = json.loads(path.read_text())["per_episode"]
-        if isinstance(episodes, str):
-            raise ValueError(f"{path}: per_episode is a string, expected a list of episodes")
         names.append(name)
-        for e in episodes:
+        for e in json.loads(path.read_text())["per_episode"]:
             by_seed.setdefault(int(e["seed"]), []).append(bool(e["success"]))
     return names, by_seed
 
 
-def expert_start(task: str, seed: int) -> tuple[bool, list[float], list[float]]:
-    """The scripted expert's success from ``reset(seed)``, and the object's and the goal's positions there."""
+def expert_starts(task: str, seeds: list[int]) -> dict[int, tuple[bool, list[float], list[float]]]:
+    """Per seed: the scripted expert's success from ``reset(seed)`` (``data.collect.expert_success``, without
+    rendering), and the object's and the goal's positions at that start."""
+    from bridgepolicy.data.collect import expert_success
     from bridgepolicy.envs.metaworld import expert_policy, make_env
 
-    env = make_env(task)
+    env, expert = make_env(task), expert_policy(task)
     try:
-        expert = expert_policy(task)
-        env.reset(seed=seed)
-        obj, goal = env.raw_obs[4:7].round(3).tolist(), env.raw_obs[-3:].round(3).tolist()
-        for _ in range(env.config.max_episode_steps):
-            _, _, _, truncated, info = env.step(expert.act(env), observe=False)
-            if info["success"]:
-                return True, obj, goal
-            if truncated:
-                break
-        return False, obj, goal
+        out = {}
+        for seed in seeds:
+            env.reset(seed=seed)
+            obj, goal = env.raw_obs[4:7].round(3).tolist(), env.raw_obs[-3:].round(3).tolist()
+            out[seed] = expert_success(env, seed, expert)["success"], obj, goal
+        return out
     finally:
         env.close()
 
@@ -70,10 +65,11 @@ def main() -> None:
     head = "| seed | failed in | expert | object | goal |" if args.expert else "| seed | failed in |"
     print(head)
     print("|---" * (head.count("|") - 1) + "|")
+    starts = expert_starts(args.task, sorted(by_seed)) if args.expert else {}
     for seed, wins in sorted(by_seed.items()):
         row = f"| {seed} | {wins.count(False)} of {len(wins)} |"
-        if args.expert:
-            ok, obj, goal = expert_start(args.task, seed)
+        if seed in starts:
+            ok, obj, goal = starts[seed]
             row += f" {'solves' if ok else 'fails'} | {obj} | {goal} |"
         print(row)
     never = [s for s, w in sorted(by_seed.items()) if not any(w)]
