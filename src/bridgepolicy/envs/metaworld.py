@@ -50,7 +50,7 @@ class MetaWorldConfig:
     # (H, W) of the `image` (render_image), box-filtered from the render (Diffusion Policy: 84 x 84); None: as rendered
     rgb_size: tuple[int, int] | None = None
     render_depth: bool = False
-    hide_sites: bool = True  # goal and target markers are not part of the scene a camera would see (DP3 would draw them)
+    hide_sites: bool = True  # goal and target markers are not scene geometry a camera would see (DP3 would draw them)
     max_episode_steps: int = 200  # DP3's episode length for MetaWorld
 
     LIMITS: ClassVar[dict[str, Range]] = {"n_points": Range(1), "max_episode_steps": Range(1)}
