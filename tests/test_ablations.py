@@ -20,9 +20,9 @@ def test_the_ablation_plan_runs_each_shared_cell_once_and_the_decisive_axes_firs
     suite = get_suite("ablations")
     plan = cells(suite)
     ids = [c.id for c in plan]
-    assert len(ids) == len(set(ids)) == 315
+    assert len(ids) == len(set(ids)) == 319
     assert sum(c.eval_only for c in plan) == 72  # NFE: 3 tasks x 3 seeds x 2 methods x 4 values besides 10
-    assert sum(len(a.cells()) for a in AXES) == 413  # so 98 cells are shared between axes
+    assert sum(len(a.cells()) for a in AXES) == 421  # so 102 cells are shared between axes
     # the Adroit twins (door and pen) of the four axes the paper ran on them: 24 + 6 + 20 + 8 cells of their own
     assert sum(c.task.startswith("adroit-") for c in plan) == 58
     # the default BridgePolicy cell of pick-place-wall, seed 0, stands in ten axes (all but demos) and runs once
@@ -40,7 +40,7 @@ def test_the_ablation_plan_runs_each_shared_cell_once_and_the_decisive_axes_firs
     assert all(c.eval_only for c in plan[-72:])
     every_view = {c.id for name, s in SUITES.items() if name != "ablations" for c in cells(s)}
     assert every_view == set(ids) and {s.results_folder for s in SUITES.values()} == {"ablations"}
-    assert len(check_configs(suite, plan)) == 315  # every cell's config is valid
+    assert len(check_configs(suite, plan)) == 319  # every cell's config is valid
     # a default cell's id names that cell only, not the variants that extend it
     assert [c.id for c in only(plan, [default])] == [default]
 
@@ -62,6 +62,9 @@ def test_a_variant_sets_only_what_its_column_names():
     shown = by_id["pick-place__DP3__seed1__goal_shown"]
     assert cell_env(shown) == {"hide_sites": False} and cell_data(suite, shown) == (10, 256)
     assert cell_overrides(suite, shown) == cell_overrides(suite, by_id["pick-place__DP3__seed1"])
+    both = by_id["pick-place-wall__BridgePolicy__seed0__goal_shown_points512"]
+    assert cell_env(both) == {"hide_sites": False} and cell_data(suite, both) == (10, 512)
+    assert "coffee-pull__DP3__seed0__goal_shown" not in by_id  # its marker lies under the crop's floor
     assert cell_overrides(suite, by_id["adroit-door__BridgePolicy__seed1__l2"])["policy"] == {"loss": "l2"}
     assert cell_overrides(suite, by_id["adroit-pen__DP3__seed1__l1"])["policy"] == {"loss": "l1"}  # DP3's sweep
     assert base["precision"] == "bf16-encoders" and base["threads"] == 1  # the fast path

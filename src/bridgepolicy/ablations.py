@@ -20,11 +20,12 @@ from typing import Any
 
 from bridgepolicy.bench import ADROIT_TUNED, Cell, Suite, _cpu_protocol
 
-# The tasks of the axes: where our BridgePolicy is furthest below the paper's (heads, fusion, aligner, cloud size,
-# goal marker); two of the paper's MetaWorld alpha tasks (alpha, lambda-gamma, L1/L2, a_T input); Figure 3's
-# MetaWorld tasks (demonstrations); and Adroit's door and pen, where the paper ran the heads, the fusion,
-# lambda-gamma and L1/L2.
+# The tasks of the axes: where our BridgePolicy is furthest below the paper's (heads, fusion, aligner, cloud size;
+# the goal marker on two of them); two of the paper's MetaWorld alpha tasks (alpha, lambda-gamma, L1/L2, a_T
+# input); Figure 3's MetaWorld tasks (demonstrations); and Adroit's door and pen, where the paper ran the heads, the
+# fusion, lambda-gamma and L1/L2.
 DIAGNOSIS_TASKS = ("coffee-pull", "pick-place", "pick-place-wall")
+GOAL_MARKER_TASKS = ("pick-place", "pick-place-wall")  # the diagnosis tasks whose goal marker the camera can see
 ALPHA_TASKS = ("coffee-push", "pick-place-wall")
 DEMO_TASKS = ("handle-pull-side", "pick-place", "stick-pull")
 ADROIT_ABLATION_TASKS = ("adroit-door", "adroit-pen")
@@ -166,13 +167,18 @@ _AXES: tuple[Axis, ...] = (
          _per_method(("BridgePolicy", "DP3"), [("256", "", {}), ("512", "points512", {"n_points": 512})]),
          default="256"),
     Axis("goal-marker", "The goal marker in the cloud",
-         "The three tasks place the object at a goal drawn at random that nothing in the scene shows but "
-         "MetaWorld's marker sphere, which our clouds leave out (`hide_sites`) and DP3's renderer, on MuJoCo's "
-         "default visual options, would draw (read from its code, not run). How much of their success does the "
-         "hidden goal cost?",
-         DIAGNOSIS_TASKS, (0, 1),
-         _per_method(("BridgePolicy", "DP3"), [("hidden", "", {}),
-                                              ("shown", "goal_shown", {"env.hide_sites": False})]),
+         "Pick-place and pick-place-wall place the object at a goal drawn at random that nothing in the scene "
+         "shows but MetaWorld's marker sphere (radius 2 cm), which our clouds leave out (`hide_sites`) and DP3's "
+         "renderer, on MuJoCo's default visual options, would draw (read from its code, not run). How much of "
+         "their success does the hidden goal cost, at our 256 points (4-6 of them on the marker) and the paper's "
+         "512 (6-15)? The 512-point hidden cells are the points axis's. Coffee-pull, the third diagnosis task, "
+         "is left out: its marker (radius 1 cm) is centred on the table top and the crop's floor at 1 cm "
+         "removes it (no point of it in 8 of 10 starts).",
+         GOAL_MARKER_TASKS, (0, 1),
+         _per_method(("BridgePolicy", "DP3"),
+                     [("hidden", "", {}), ("shown", "goal_shown", {"env.hide_sites": False}),
+                      ("hidden, 512 points", "points512", {"n_points": 512}),
+                      ("shown, 512 points", "goal_shown_points512", {"env.hide_sites": False, "n_points": 512})]),
          default="hidden"),
     Axis("nfe", "Sampling steps (evaluation only)",
          "How does success change with the number of sampling steps, for the bridge and for DDIM? The cells "
