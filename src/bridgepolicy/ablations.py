@@ -171,9 +171,9 @@ _AXES: tuple[Axis, ...] = (
          "shows but MetaWorld's marker sphere (radius 2 cm), which our clouds leave out (`hide_sites`) and DP3's "
          "renderer, on MuJoCo's default visual options, would draw (read from its code, not run). How much of "
          "their success does the hidden goal cost, at our 256 points (4-6 of them on the marker) and the paper's "
-         "512 (6-15)? The 512-point hidden cells are the points axis's. Coffee-pull, the third diagnosis task, "
-         "is left out: its marker (radius 1 cm) is centred on the table top and the crop's floor at 1 cm "
-         "removes it (no point of it in 8 of 10 starts).",
+         "512 (6-15; `benchmarks/goal_marker_points.py`)? The 512-point hidden cells are the points axis's. "
+         "Coffee-pull, the third diagnosis task, is left out: its marker (radius 1 cm) is centred on the table "
+         "top, under the crop's floor at 1 cm, so that showing it adds at most one point (none in 15 of 20 starts).",
          GOAL_MARKER_TASKS, (0, 1),
          _per_method(("BridgePolicy", "DP3"),
                      [("hidden", "", {}), ("shown", "goal_shown", {"env.hide_sites": False}),
