@@ -97,6 +97,22 @@ def test_the_expert_solves_the_task_within_the_episode(env):
     assert info["success"] and t < 150  # measured: 93 steps for seed 0
 
 
+def test_an_expert_episode_without_rendering_reports_the_simulator_after_each_step():
+    from bridgepolicy.data.collect import expert_success
+
+    env = make_env("pick-place-wall", n_points=256)
+    try:
+        path = []
+        result = expert_success(env, 0, after_step=lambda e: path.append(e.raw_obs[4:7].copy()))
+        goal = env.raw_obs[-3:]
+    finally:
+        env.close()
+    # one call per step; the episode ends at its first success, with the object within MetaWorld's 7 cm of the
+    # goal, having been carried there from 26 cm away in 96 steps (measured at seed 0)
+    assert result["success"] and len(path) == result["steps"] == result["first_success_step"]
+    assert np.linalg.norm(path[-1] - goal) <= 0.07 < np.linalg.norm(path[0] - goal)
+
+
 def test_the_goal_marker_is_in_the_cloud_from_the_first_frame_only_when_sites_are_shown():
     # pick-place-wall's goal is a sphere site of radius 2 cm; the default cloud leaves it out (measured: the
     # nearest point 21 cm from the goal at this seed), a cloud with sites shown has its surface (2.0 cm), at this

@@ -98,10 +98,12 @@ def run_expert_episode(
     return {k: np.stack(v) for k, v in frames.items()}, ok
 
 
-def expert_success(env, seed: int, expert=None, actions: list | None = None) -> dict[str, Any]:
+def expert_success(env, seed: int, expert=None, actions: list | None = None,
+                   after_step: Callable | None = None) -> dict[str, Any]:
     """One expert episode without rendering observations (the expert reads the simulator): whether it
     succeeded by the task's rule, the step of its first success, and its seconds; the executed actions are
-    appended to ``actions`` when it is given."""
+    appended to ``actions`` when it is given, and ``after_step(env)`` is called after each step (to read the
+    simulator's state along the way)."""
     expert = expert or registry.expert_policy(env.config.task)
     until_end = registry.success_rule(env.config) == "final"
     t0 = time.perf_counter()
@@ -114,6 +116,8 @@ def expert_success(env, seed: int, expert=None, actions: list | None = None) -> 
             actions.append(action)
         _, _, _, truncated, info = env.step(action, observe=False)
         t += 1
+        if after_step is not None:
+            after_step(env)
         if info["success"] and first is None:
             first = t
         if truncated or (info["success"] and not until_end):
