@@ -107,5 +107,6 @@ def main() -> None:
             r = np.corrcoef(fail, [getattr(starts[s], name) for s in sorted(by_seed)])[0, 1]
             print(f"correlation of an episode's failure rate with {name}: {r:+.2f}")
 
+
 if __name__ == "__main__":
     main()
