@@ -280,7 +280,6 @@ def test_a_smoke_ablation_runs_evaluates_saved_policies_and_reports_the_files_nu
 def test_the_protocol_names_the_demonstrations_the_variants_share_and_not_those_a_variant_collects_itself():
     from bridgepolicy.ablation_report import shared_datasets
 
-    suite = get_suite("ablate-goal-marker")
     plan = {c.id: c for c in get_axis("goal-marker").cells()}
 
     def rec(cell_id, sha, episodes=10, n_points=256):
@@ -289,10 +288,10 @@ def test_the_protocol_names_the_demonstrations_the_variants_share_and_not_those_
 
     records = [rec("pick-place__BridgePolicy__seed0", "aaa"), rec("pick-place__DP3__seed1", "aaa"),
                rec("pick-place__DP3__seed0__goal_shown", "bbb")]  # clouds with the marker: a set of its own
-    assert shared_datasets(suite, records, plan) == {"pick-place": "aaa"}
+    assert shared_datasets(records, plan) == {"pick-place": "aaa"}
     records.append(rec("pick-place__DP3__seed0", "ccc"))  # a shared cell on another set is not comparable
     with pytest.raises(ValueError, match="the pick-place cells were trained on different demonstrations"):
-        shared_datasets(suite, records, plan)
+        shared_datasets(records, plan)
 
 
 def test_an_adroit_twin_has_a_table_of_its_own_with_its_axis_s_variants_on_adroit_s_tuned_loss(tmp_path):

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from bridgepolicy.ablations import Axis, Variant
-from bridgepolicy.bench import Cell, Suite, cell_config, cell_env, load_results
+from bridgepolicy.bench import Cell, Suite, cell_config, is_data_key, load_results
 from bridgepolicy.bench_report import (
     compute_cost, dataset_fingerprints, difference_interval, evaluation_words, fmt_seeds, seed_spread_difference,
     paper_ablations, pooled_successes, table_row, write_page,
@@ -500,12 +500,13 @@ def load_ablation_records(results_dirs: list[Path]) -> dict[str, dict[str, Any]]
     return seen
 
 
-def shared_datasets(suite: Suite, records: list[dict[str, Any]], plan: dict[str, Cell]) -> dict[str, str]:
+def shared_datasets(records: list[dict[str, Any]], plan: dict[str, Cell]) -> dict[str, str]:
     """Each task's fingerprint of the demonstrations its variants share, from the records of ``plan``'s cells: not
-    those of a variant that collects its own (more or fewer episodes or points, or in another environment: the
-    goal marker shown). Shared cells of one task on different sets are an error (``dataset_fingerprints``)."""
-    return dataset_fingerprints([r for r in records if r["dataset"]["episodes"] == suite.episodes
-                                 and r["dataset"]["n_points"] == suite.n_points and not cell_env(plan[r["cell"]])])
+    those of a variant whose sweep chooses its own (``bench.is_data_key``: more or fewer episodes or points, or
+    another environment, such as the goal marker shown). Shared cells of one task on different sets are an error
+    (``dataset_fingerprints``)."""
+    return dataset_fingerprints([r for r in records
+                                 if not any(is_data_key(key) for key, _ in plan[r["cell"]].sweep)])
 
 
 def write_ablation_report(suite: Suite, results_dirs: list[Path], out_md: Path) -> Path:
@@ -518,7 +519,7 @@ def write_ablation_report(suite: Suite, results_dirs: list[Path], out_md: Path) 
     known = set(plan)
     mine = [r for cid, r in records.items() if cid in known]
     _, episodes = evaluation_words(suite)
-    fingerprints = shared_datasets(suite, mine, plan)
+    fingerprints = shared_datasets(mine, plan)
     trained = [r for r in mine if not r.get("evaluates")]
     lines = [
         "# Ablations: which part of BridgePolicy carries its gain", "",
