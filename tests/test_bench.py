@@ -194,6 +194,10 @@ def test_a_bf16_suite_on_a_cpu_without_bf16_units_says_it_will_be_slow(tmp_path,
             out = capsys.readouterr().out
             warned = "its cells train under bf16 autocast, and this CPU (" in out and "has no bfloat16 units" in out
             assert warned == (not native and sweep.endswith("bf16-encoders")), (native, sweep, out)
+            # --list warns alike, below its estimate
+            assert main(["bench", "--suite", "smoke", "--root", str(tmp_path), "--sweep", sweep, "--list"]) == 0
+            listed = capsys.readouterr().out.splitlines()
+            assert listed[-1].startswith("bench smoke: its cells train under bf16 autocast") == warned, listed
     assert not (tmp_path / "runs").exists()
 
 

@@ -514,6 +514,18 @@ def check_configs(suite: Suite, todo: list[Cell]) -> list["TrainConfig"]:
     return configs
 
 
+def bf16_emulation_warning(suite: Suite, configs: list["TrainConfig"]) -> str | None:
+    """What to tell a user about to run these cells under bf16 autocast on a CPU that emulates it; None when none
+    would."""
+    from bridgepolicy.train import bf16_emulated
+
+    if not any(bf16_emulated(c.precision, c.device) for c in configs):
+        return None
+    return (f"bench {suite.name}: its cells train under bf16 autocast, and this CPU ({cpu_model()}) has no bfloat16 "
+            "units: each training step will take several times as long as in float32 (docs/performance.md); "
+            "a machine whose CPU has AVX512-BF16 or AMX runs them faster")
+
+
 def default_jobs(threads: list[int]) -> int:
     """How many cells run at once by default: as many as the cores hold at the cells' ``threads`` (one at a
     time for cells that take every core, as cpu8's do)."""
@@ -537,12 +549,8 @@ def run_suite(
     todo = todo[:limit] if limit else todo
     configs = check_configs(suite, todo)
     threads = [c.threads for c in configs]
-    from bridgepolicy.train import bf16_emulated
-
-    if any(bf16_emulated(c.precision, c.device) for c in configs):
-        print(f"bench {suite.name}: its cells train under bf16 autocast, and this CPU ({cpu_model()}) has no bfloat16 "
-              "units: each training step will take several times as long as in float32 (docs/performance.md); "
-              "a machine whose CPU has AVX512-BF16 or AMX runs them faster", flush=True)
+    if warning := bf16_emulation_warning(suite, configs):
+        print(warning, flush=True)
     jobs = min(jobs or default_jobs(threads), max(len(todo), 1))
     if jobs < 1:
         raise ValueError(f"jobs must be at least 1, got {jobs}")
@@ -636,7 +644,7 @@ def suite_status(
     rows = []
     for cell in shard(only(cells(suite, sweep), cell_ids), shard_spec):
         result = result_path(results_dir, cell)
-        row: dict[str, Any] = {"cell": cell.id, "state": "todo", "eval_only": cell.eval_only}
+        row: dict[str, Any] = {"cell": cell.id, "state": "todo", "eval_only": cell.eval_only, "spec": cell}
         if result.exists():
             rec = json.loads(result.read_text())
             row.update(state="done", final=rec["final_success_rate"], best5=rec["best5_success_rate"],

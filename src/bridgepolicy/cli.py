@@ -304,7 +304,7 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _bench_list(suite, rows: list[dict]) -> int:
-    from bridgepolicy.bench import CellCosts
+    from bridgepolicy.bench import CellCosts, bf16_emulation_warning, cell_config
 
     for r in rows:
         detail = ""
@@ -326,6 +326,9 @@ def _bench_list(suite, rows: list[dict]) -> int:
     if evals_left:
         eta += f", and {evals_left} evaluation-only cells"
     print(f"suite {suite.name}: {len(done)} of {len(rows)} cells done{eta}")
+    to_train = [cell_config(suite, r["spec"]) for r in rows if r["state"] != "done" and not r["eval_only"]]
+    if warning := bf16_emulation_warning(suite, to_train):
+        print(warning + "; the estimate above is at the speed of the machines that ran the cells done")
     return 0
 
 
