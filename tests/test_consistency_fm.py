@@ -27,3 +27,15 @@ def test_a_wrong_velocity_is_penalised_and_the_target_branch_carries_no_gradient
     loss = consistency_fm_loss(v, x1, noise, t, target_grad=True)
     (g_both,) = torch.autograd.grad(loss, w)
     assert not torch.allclose(g_stop, g_both)
+
+
+def test_boundary_zero_anchors_every_sample_to_the_straight_path_which_is_segment_wise_flow_matching():
+    x1, noise = torch.randn(16, 4, 2), torch.randn(16, 4, 2)
+    t = torch.rand(16) * 0.99 + 0.01
+    v = lambda x, t: 0.5 * x + t.view(-1, 1, 1)  # noqa: E731  (any velocity)
+    end = torch.where(t <= 0.5, 0.5, 1.0).view(-1, 1, 1)
+    tt = t.view(-1, 1, 1)
+    fm = ((end - tt) ** 2 * (v(tt * x1 + (1 - tt) * noise, t) - (x1 - noise)) ** 2).mean()
+    assert torch.allclose(consistency_fm_loss(v, x1, noise, t, boundary=0.0), fm, rtol=1e-5)
+    # FlowPolicy's default (boundary 1) asks only for agreement with the network's own extrapolation: another loss
+    assert not torch.allclose(consistency_fm_loss(v, x1, noise, t), fm, rtol=1e-2)

@@ -20,11 +20,14 @@ class FlowConfig(PolicyConfig):
     alpha: float = 1e-5  # weight of the velocity-consistency term
     nfe: int = 1
     target_grad: bool = False  # True: gradient through the r-branch, as in FlowPolicy's code
+    # f_r is the straight path's point (not the network's extrapolation) where r >= boundary: 1 (FlowPolicy's
+    # default) anchors only at the data, 0 everywhere, which makes the loss segment-wise flow matching
+    boundary: float = 1.0
     time_scale: float = 100.0  # t in [0, 1] is embedded as t * time_scale, like the other heads' steps
 
     LIMITS: ClassVar[dict[str, Range]] = {**PolicyConfig.LIMITS, "eps": Range(0, 1, open_high=True),
                                           "delta": Range(0, open_low=True), "num_segments": Range(1),
-                                          "alpha": Range(0), "nfe": Range(1)}
+                                          "alpha": Range(0), "nfe": Range(1), "boundary": Range(0, 1)}
 
 
 class FlowPolicy(Policy):
@@ -38,9 +41,8 @@ class FlowPolicy(Policy):
         c = self.config
         B = action.shape[0]
         t = torch.rand(B, device=action.device) * (1 - c.eps) + c.eps
-        loss = consistency_fm_loss(
-            self._velocity(cond), action, torch.randn_like(action), t, c.delta, c.num_segments, c.alpha, c.target_grad
-        )
+        loss = consistency_fm_loss(self._velocity(cond), action, torch.randn_like(action), t, c.delta, c.num_segments,
+                                   c.alpha, c.target_grad, c.boundary)
         return loss, {"loss": loss.detach()}
 
     def generate(self, cond, obs, generator):
