@@ -53,6 +53,35 @@ def test_the_loss_norm_is_the_mean_absolute_or_squared_error_of_the_prediction(h
         make_config("diffusion", loss="huber")
 
 
+class _Constant(torch.nn.Module):
+    """A U-Net that outputs one fixed chunk whatever its input."""
+
+    def __init__(self, chunk):
+        super().__init__()
+        self.chunk = chunk
+
+    def forward(self, x, t, cond):
+        return self.chunk.expand_as(x)
+
+
+def test_the_flow_head_predicting_the_sample_lands_on_it_in_one_step_and_its_loss_is_its_error():
+    chunk = torch.tensor([[[0.5, -1.0], [0.25, 0.0]]])
+    action = chunk.clone()
+    for prediction in ("sample", "velocity"):
+        p = make_policy("flow", state_dim=3, action_dim=2, horizon=2, n_action_steps=1, prediction=prediction)
+        p.unet = _Constant(chunk)
+        out = p.generate(torch.zeros(3, 8), {}, torch.Generator().manual_seed(0))
+        noise = torch.randn((3, 2, 2), generator=torch.Generator().manual_seed(0))
+        # one Euler step from the noise: x = noise + v(noise, 0), v = (a_hat - noise) / (1 - 0) when the U-Net
+        # gives the sample a_hat, v = its output when it gives the velocity
+        assert torch.allclose(out, chunk.expand(3, 2, 2) if prediction == "sample" else noise + chunk)
+        if prediction == "sample":
+            # a U-Net that outputs the demonstrated chunk itself is the exact answer: the consistency loss is 0
+            assert p.compute_loss(action, torch.zeros(1, 8), {})[0].item() < 1e-10
+    with pytest.raises(ValueError, match="prediction"):
+        make_config("flow", prediction="epsilon")
+
+
 def test_bridge_loss_trains_the_aligner_through_z_obs_and_clip(batch):
     p = small_policy("bridge", alpha=0.0)  # L_DB alone: z_obs is not detached
     loss, metrics = p(batch)

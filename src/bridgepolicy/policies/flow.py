@@ -24,10 +24,14 @@ class FlowConfig(PolicyConfig):
     # default) anchors only at the data, 0 everywhere, which makes the loss segment-wise flow matching
     boundary: float = 1.0
     time_scale: float = 100.0  # t in [0, 1] is embedded as t * time_scale, like the other heads' steps
+    # what the U-Net outputs: "velocity" v (FlowPolicy), or "sample", the clean chunk a_hat, with
+    # v = (a_hat - x_t) / (1 - t) (t clamped to 1 - eps): the same loss and sampler, another parameterisation
+    prediction: str = "velocity"
 
     LIMITS: ClassVar[dict[str, Range]] = {**PolicyConfig.LIMITS, "eps": Range(0, 1, open_high=True),
                                           "delta": Range(0, open_low=True), "num_segments": Range(1),
                                           "alpha": Range(0), "nfe": Range(1), "boundary": Range(0, 1)}
+    CHOICES: ClassVar[dict[str, tuple]] = {**PolicyConfig.CHOICES, "prediction": ("velocity", "sample")}
 
 
 class FlowPolicy(Policy):
@@ -35,7 +39,10 @@ class FlowPolicy(Policy):
     config_class = FlowConfig
 
     def _velocity(self, cond: torch.Tensor):
-        return lambda x, t: self.unet(x, t * self.config.time_scale, cond)
+        c = self.config
+        if c.prediction == "velocity":
+            return lambda x, t: self.unet(x, t * c.time_scale, cond)
+        return lambda x, t: (self.unet(x, t * c.time_scale, cond) - x) / (1 - t).clamp(min=c.eps).view(-1, 1, 1)
 
     def compute_loss(self, action, cond, obs):
         c = self.config
