@@ -64,7 +64,7 @@ class _Constant(torch.nn.Module):
         return self.chunk.expand_as(x)
 
 
-def test_the_flow_head_predicting_the_sample_lands_on_it_in_one_step_and_its_loss_is_its_error():
+def test_the_flow_head_predicting_the_sample_lands_on_it_in_one_step_and_the_exact_chunk_has_zero_loss():
     chunk = torch.tensor([[[0.5, -1.0], [0.25, 0.0]]])
     action = chunk.clone()
     for prediction in ("sample", "velocity"):
