@@ -31,11 +31,16 @@ def test_forward_gives_a_finite_loss_whose_gradient_reaches_the_encoder_and_the_
         assert any(q.grad is not None and q.grad.abs().sum() > 0 for q in part.parameters()), type(part).__name__
 
 
-class _Zero(torch.nn.Module):
-    """A U-Net that predicts zeros: the loss is then the norm of the target itself."""
+class _Constant(torch.nn.Module):
+    """A U-Net that outputs one fixed chunk whatever its input (zeros: the loss is then the norm of
+    the target itself)."""
+
+    def __init__(self, chunk):
+        super().__init__()
+        self.chunk = chunk
 
     def forward(self, x, t, cond):
-        return torch.zeros_like(x)
+        return self.chunk.expand_as(x)
 
 
 @pytest.mark.parametrize("head", ["diffusion", "regression"])
@@ -45,23 +50,12 @@ def test_the_loss_norm_is_the_mean_absolute_or_squared_error_of_the_prediction(h
     for norm in ("l1", "l2"):
         p = make_policy(head, state_dim=3, action_dim=2, horizon=2, n_action_steps=1, loss=norm,
                         **({"prediction_type": "sample"} if head == "diffusion" else {}))
-        p.unet = _Zero()
+        p.unet = _Constant(torch.zeros(()))
         losses[norm] = p.compute_loss(action, torch.zeros(1, 8), {})[0].item()
     assert losses == {"l1": pytest.approx(0.875), "l2": pytest.approx(1.3125)}
     assert make_config("diffusion").loss == "l2"  # DP3's MSE stays the default
     with pytest.raises(ValueError, match="loss"):
         make_config("diffusion", loss="huber")
-
-
-class _Constant(torch.nn.Module):
-    """A U-Net that outputs one fixed chunk whatever its input."""
-
-    def __init__(self, chunk):
-        super().__init__()
-        self.chunk = chunk
-
-    def forward(self, x, t, cond):
-        return self.chunk.expand_as(x)
 
 
 def test_the_flow_head_predicting_the_sample_lands_on_it_in_one_step_and_the_exact_chunk_has_zero_loss():
