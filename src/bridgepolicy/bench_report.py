@@ -498,8 +498,8 @@ def _draw_bars(suite: Suite, final: dict[str, dict[str, list[float]]], paper: di
     ax.set_xticklabels(tasks, rotation=30, ha="right")
     ax.set_ylabel("final success rate")
     ax.set_ylim(0, 1.05)
-    entries = len(methods) + 2
-    per_row = min(entries, max(1, int(ax.figure.get_figwidth() / 1.25)))  # about 1.25 inches an entry at size 8
+    entries = len(ax.get_legend_handles_labels()[1])
+    per_row = max(1, min(entries, int(ax.figure.get_figwidth() / 1.25)))  # about 1.25 inches an entry at size 8
     ax.legend(fontsize=8, ncol=per_row, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
     n = max((len(v) for per in final.values() for v in per.values()), default=0)
     ax.set_title(f"suite {suite.name}: final success, mean ± std over seeds (up to {n}) and each seed",
