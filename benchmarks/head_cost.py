@@ -23,7 +23,8 @@ import torch
 from bridgepolicy.keys import ACTION, IMAGE, POINT_CLOUD, STATE
 from bridgepolicy.bench import cpu_model
 from bridgepolicy.policies import make_policy
-from bridgepolicy.train import cpu_has_bf16, training_step
+from bridgepolicy.bf16 import cpu_has_bf16
+from bridgepolicy.train import training_step
 
 
 def batch(B: int, points: int, image: int, seed: int = 0) -> dict[str, torch.Tensor]:

@@ -184,11 +184,11 @@ def test_a_bad_value_in_a_suite_or_its_sweep_is_refused_before_any_cell_runs(tmp
     assert not (tmp_path / "data").exists() and not (tmp_path / "runs").exists()
 
 
-def test_a_bf16_suite_on_a_cpu_without_bf16_units_says_it_will_be_slow(tmp_path, capsys, monkeypatch):
-    import bridgepolicy.train as train_module
+def test_a_bf16_suite_on_a_cpu_without_bf16_units_says_what_it_gains_there(tmp_path, capsys, monkeypatch):
+    import bridgepolicy.bf16 as bf16_module
 
     for native in (False, True):
-        monkeypatch.setattr(train_module, "cpu_has_bf16", lambda: native)
+        monkeypatch.setattr(bf16_module, "cpu_has_bf16", lambda: native)
         for sweep in ("precision=bf16-encoders", "precision=fp32"):  # --minutes 0: the plan is checked, nothing runs
             assert main(["bench", "--suite", "smoke", "--root", str(tmp_path), "--sweep", sweep, "--minutes", "0"]) == 0
             out = capsys.readouterr().out

@@ -416,17 +416,17 @@ def test_a_run_folder_from_before_a_config_field_existed_resumes(demos, tmp_path
         train(tiny(demos, tmp_path, steps=2, precision="bf16", eval={"final": False}), resume=True)
 
 
-def test_bf16_on_a_cpu_without_bf16_units_warns_that_it_is_slower_there(demos, tmp_path, monkeypatch):
+def test_bf16_on_a_cpu_without_bf16_units_warns_that_it_gains_nothing_there(demos, tmp_path, monkeypatch):
     import warnings
 
-    import bridgepolicy.train as train_module
+    import bridgepolicy.bf16 as bf16_module
 
     cfg = dict(steps=1, eval={"final": False})
-    monkeypatch.setattr(train_module, "cpu_has_bf16", lambda: False)
-    with pytest.warns(UserWarning, match=r"precision=bf16-encoders on a CPU without bfloat16 units .* slower than fp32"):
+    monkeypatch.setattr(bf16_module, "cpu_has_bf16", lambda: False)
+    with pytest.warns(UserWarning, match=r"precision=bf16-encoders on a CPU without bfloat16 units .* no faster than fp32"):
         train(tiny(demos, tmp_path / "emulated", precision="bf16-encoders", **cfg))
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
         train(tiny(demos, tmp_path / "fp32", **cfg))  # float32 is not warned about
-        monkeypatch.setattr(train_module, "cpu_has_bf16", lambda: True)
+        monkeypatch.setattr(bf16_module, "cpu_has_bf16", lambda: True)
         train(tiny(demos, tmp_path / "native", precision="bf16-encoders", **cfg))

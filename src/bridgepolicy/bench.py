@@ -403,7 +403,7 @@ def _provenance(at_once: int) -> dict[str, Any]:
     bits of any result, depend on it)."""
     import torch
 
-    from bridgepolicy.train import cpu_has_bf16
+    from bridgepolicy.bf16 import cpu_has_bf16
 
     return {"versions": _versions(), "git_commit": _git_commit(),
             "machine": {"cpus": os.cpu_count(), "threads": torch.get_num_threads(), "cells_at_once": at_once,
@@ -517,13 +517,13 @@ def check_configs(suite: Suite, todo: list[Cell]) -> list["TrainConfig"]:
 def bf16_emulation_warning(suite: Suite, configs: list["TrainConfig"]) -> str | None:
     """What to tell a user about to run these cells under bf16 autocast on a CPU that emulates it; None when none
     would."""
-    from bridgepolicy.train import bf16_emulated
+    from bridgepolicy.bf16 import bf16_emulated
 
     if not any(bf16_emulated(c.precision, c.device) for c in configs):
         return None
     return (f"bench {suite.name}: its cells train under bf16 autocast, and this CPU ({cpu_model()}) has no bfloat16 "
-            "units: each training step will take several times as long as in float32 (docs/performance.md); "
-            "a machine whose CPU has AVX512-BF16 or AMX runs them faster")
+            "units: their products run as float32 kernels on bf16 inputs, at about float32's speed "
+            "(docs/performance.md); a machine whose CPU has AVX512-BF16 or AMX runs them faster")
 
 
 def default_jobs(threads: list[int]) -> int:

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from bridgepolicy.bf16 import bf16_emulated, bf16_products
 from bridgepolicy.configs import Range, from_dict, read_json, to_dict, validate
 from bridgepolicy.data.dataset import (
     Demonstrations, WindowDataset, WindowSource, data_shapes, load_dataset, split_episodes,
@@ -145,17 +146,6 @@ class TrainResult:
     evaluations: list[dict[str, Any]]
     final_eval: dict[str, Any] | None
     summary: dict[str, Any]  # what summary.json holds (empty on ranks other than 0)
-
-
-def cpu_has_bf16() -> bool:
-    """Whether this CPU multiplies bfloat16 in hardware (AVX512-BF16 or AMX). Without either, oneDNN emulates
-    bf16 matrix products, and bf16 autocast is slower than float32 (docs/performance.md)."""
-    return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
-
-
-def bf16_emulated(precision: str, device_type: str) -> bool:
-    """Whether a run at ``precision`` on ``device_type`` would autocast to bfloat16 on a CPU without bf16 units."""
-    return precision != "fp32" and device_type == "cpu" and not cpu_has_bf16()
 
 
 def resolve_device(name: str) -> torch.device:
@@ -363,8 +353,8 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
 
     if rank == 0 and bf16_emulated(config.precision, device.type):
         warnings.warn(f"precision={config.precision} on a CPU without bfloat16 units (no AVX512-BF16, no AMX): "
-                      "autocast is emulated and slower than fp32 here (a bridge step 3.6x slower on an AVX2-only "
-                      "CPU, docs/performance.md)", stacklevel=2)
+                      "autocast's products run as float32 kernels on bf16 inputs (the same arithmetic, "
+                      "bridgepolicy.bf16), so it is no faster than fp32 here (docs/performance.md)", stacklevel=2)
     if policy.unet is not None:
         policy.unet.autocast = config.precision != "bf16-encoders"
     opt = torch.optim.AdamW(policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay,
@@ -455,10 +445,11 @@ def training_step(model: torch.nn.Module, batch: dict[str, torch.Tensor], opt: t
     """The optimiser step of every head: forward and loss (under bfloat16 autocast when ``bf16``; weights and
     optimiser stay float32), backward, the gradient norm clipped to ``grad_clip`` when it is set, AdamW."""
     device_type = next(model.parameters()).device.type
-    with torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16):
-        loss, metrics = model(batch)
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
+    with bf16_products(device_type, enabled=bf16):
+        with torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16):
+            loss, metrics = model(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
     if grad_clip:
         metrics["grad_norm"] = torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip).detach()
     opt.step()
