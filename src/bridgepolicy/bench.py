@@ -183,8 +183,8 @@ SUITES: dict[str, Suite] = {
         methods=TABLE1_METHODS,
         seeds=(0, 1, 2),
         tuned=ADROIT_TUNED,
-        # float32 as cpu8, not the fast path: the fast path's gain needs bf16 units, and without them it is 3.6x
-        # slower than float32 (docs/performance.md); no adroit3 cell had run when this was chosen
+        # float32 as cpu8, not the fast path: the fast path's gain needs bf16 units, and without them it was then
+        # 3.6x slower than float32 (docs/performance.md); no adroit3 cell had run when this was chosen
         train=_cpu_protocol(2000, eval_every=1000, fast=False),
         description="The paper's Adroit table at CPU scale: cpu8's protocol (10 demonstrations from the experts "
                     "made here: the door's and the hammer's scripts, the pen's PPO policy; 2000 steps, batch 64, 256 "
