@@ -5,10 +5,11 @@ products in float32 and rounds its output to bf16. A CPU with AVX512-BF16 or AMX
 without them, PyTorch's bf16 kernels for it run several times slower than its float32 ones (docs/performance.md).
 The same arithmetic is there at float32 speed: a bf16 number is exact in float32 and so is the product of two of
 them (8 + 8 significant bits fit in float32's 24), so a float32 kernel on the upcast inputs sums the same exact
-products in float32, and rounding its output to bf16 gives what the bf16 kernel gives, up to the order of the
-sums (which differs between any two kernels or CPUs). ``bf16_products`` routes autocast's products through float32
-kernels that way where the CPU lacks the units; everything else autocast does (which ops run in bf16, what is cast
-where) is unchanged.
+products in float32, and rounding its output to bf16 gives the result autocast stands for, up to the order of
+the sums (which differs between any two kernels or CPUs; PyTorch's own bf16 transposed convolution strays further
+on an AVX2 CPU, docs/performance.md). ``bf16_products`` routes autocast's products through float32 kernels that
+way where the CPU lacks the units; everything else autocast does (which ops run in bf16, what is cast where) is
+unchanged.
 """
 
 from __future__ import annotations
