@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from bridgepolicy.bench import SUITES, CellCosts, cells, get_suite, only, run_suite, shard
+from bridgepolicy.bench import (SUITES, CellCosts, cells, cpu_label, expected_cell_seconds, get_suite, only, run_suite,
+                               shard)
 from bridgepolicy.configs import parse_sweep
 from bridgepolicy.bench_report import default_report_path, paper_results
 from bridgepolicy.cli import main
@@ -56,9 +57,27 @@ def test_cell_costs_count_only_cells_that_ran_in_one_go_in_their_medians():
     cost = CellCosts.of(records)
     assert (cost.cells, cost.whole_cells, cost.median_cell_seconds) == (4, 3, 200)
     assert cost.median_step_seconds == {"A": pytest.approx(0.3), "B": 0.3}  # the resumed cell left out
-    assert cost.total_seconds == 605 and cost.hours_for(36) == pytest.approx(2.0) and cost.cpus == ["2"]
-    assert CellCosts.of([]).hours_for(5) is None
+    assert cost.total_seconds == 605 and cost.cpus == ["2"]
     assert cost.cpu_models == {"": 4}  # files that do not name their CPU
+
+
+def test_a_cells_expected_time_is_its_methods_on_this_kind_of_cpu_where_there_are_some():
+    fast, slow = {"cpu": "X", "cpu_capability": "AVX512", "bf16_units": True}, {"cpu": "X", "cpu_capability": "AVX2"}
+
+    def rec(method, seconds, machine, steps_this_run=10):
+        return {"method": method, "cell_seconds": seconds, "steps_this_run": steps_this_run, "config": {"steps": 10},
+                "machine": machine}
+
+    records = [rec("DP", 3000, fast), rec("DP", 5000, fast), rec("DP", 9000, slow), rec("DP3", 600, fast),
+               rec("DP3", 900, slow), rec("DP3", 1, slow, steps_this_run=3)]  # the last resumed: left out
+    here, elsewhere = cpu_label(slow), cpu_label(fast)
+    assert here == "X (AVX2, no bf16 units)"
+    assert expected_cell_seconds(records, "DP", here) == 9000  # DP's on this kind of CPU
+    assert expected_cell_seconds(records, "DP", elsewhere) == 4000
+    assert expected_cell_seconds(records, "DP", "another CPU") == 5000  # DP's on any
+    assert expected_cell_seconds(records, "VITA", here) == 4950  # every method's on this kind
+    assert expected_cell_seconds(records, "VITA", "another CPU") == 3000  # every method's on any
+    assert expected_cell_seconds([], "DP", here) is None
 
 
 def test_each_suite_has_a_report_of_its_own():
@@ -104,7 +123,9 @@ def test_a_suite_runs_skips_finished_cells_and_reports(tmp_path, capsys):
     assert listing[0].startswith("done     reach__BridgePolicy__seed0")
     assert f"final {rec['final_success_rate']:.2f}" in listing[0]
     assert listing[1].split() == ["started", "reach__DP3__seed0", "newest", "checkpoint", "at", "step", "4"]
-    assert listing[2].startswith("suite smoke: 1 of 2 cells done; at the median cell time so far")
+    assert listing[2].startswith("suite smoke: 1 of 2 cells done; at the median time so far of each method's cells "
+                                 "(this CPU's where it has some), about ")
+    assert listing[2].endswith("h to go for the 1 cells to train (DP3: none done yet, counted at the median of all)")
     (tmp_path / "dp3.json").rename(root / "results" / "smoke" / "reach__DP3__seed0.json")
     out = tmp_path / "docs" / "results.md"
     assert main(["bench-report", "--suite", "smoke", "--root", str(root), "--out", str(out)]) == 0

@@ -403,12 +403,19 @@ def _provenance(at_once: int) -> dict[str, Any]:
     bits of any result, depend on it)."""
     import torch
 
-    from bridgepolicy.bf16 import cpu_has_bf16
-
     return {"versions": _versions(), "git_commit": _git_commit(),
             "machine": {"cpus": os.cpu_count(), "threads": torch.get_num_threads(), "cells_at_once": at_once,
-                        "cpu": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-                        "bf16_units": cpu_has_bf16()}}
+                        **this_cpu()}}
+
+
+def this_cpu() -> dict[str, Any]:
+    """This machine's CPU as a result file's ``machine`` names it: its model, torch's vector capability and
+    whether it multiplies bfloat16 in hardware."""
+    import torch
+
+    from bridgepolicy.bf16 import cpu_has_bf16
+
+    return {"cpu": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(), "bf16_units": cpu_has_bf16()}
 
 
 def cpu_model() -> str:
@@ -541,9 +548,10 @@ def run_suite(
     """Run the suite's missing cells (this shard's share), ``jobs`` at a time (default ``default_jobs``);
     returns the records made now.
 
-    ``minutes`` bounds the run for a machine lent for a while: a cell starts only if, at the median time
-    of the suite's cells done so far, it would end within that many minutes of the start (before any cell
-    is done, a cell starts while time is left). Stopping between cells loses nothing."""
+    ``minutes`` bounds the run for a machine lent for a while: a cell starts only if, at the median time of
+    the suite's cells of its method done so far (``expected_cell_seconds``), it would end within that many
+    minutes of the start (before any cell is done, a cell starts while time is left). Stopping between cells
+    loses nothing."""
     chosen = shard(only(cells(suite, sweep), cell_ids), shard_spec)
     todo = [c for c in chosen if not result_path(results_dir, c).exists()]
     todo = todo[:limit] if limit else todo
@@ -611,10 +619,11 @@ def _run_cells(suite: Suite, numbered: list[tuple[int, Cell]], total: int, resul
     """Run cells (numbered k of ``total``) one after the other until the deadline would be passed; their
     records are appended to ``done`` as they finish (returned)."""
     finished, done = load_results(results_dir), [] if done is None else done
+    cpu = cpu_label(this_cpu()) if deadline is not None else ""
     for i, (k, cell) in enumerate(numbered):
         if deadline is not None:
             left = deadline - time.time()
-            need = CellCosts.of(finished).median_cell_seconds or 0.0
+            need = expected_cell_seconds(finished, cell.method, cpu) or 0.0
             if need >= left:
                 n = len(numbered) - i
                 what = f"stopping with {n} cell{'s' * (n != 1)} to do" if at_once == 1 else f"skipping cell {k}/{total}"
@@ -695,12 +704,19 @@ class CellCosts:
             cpu_models=dict(collections.Counter(cpu_label(r.get("machine", {})) for r in records).most_common()),
         )
 
-    def hours_for(self, n_cells: int) -> float | None:
-        """The hours n more cells take at the median cell so far, as many at once as then (None before any
-        cell ran in one go)."""
-        if self.median_cell_seconds is None:
-            return None
-        return n_cells * self.median_cell_seconds / self.cells_at_once / 3600
+
+
+def expected_cell_seconds(records: list[dict[str, Any]], method: str, cpu: str) -> float | None:
+    """What a cell of ``method`` should take, from the finished cells that ran in one go: the median of that
+    method's on this kind of CPU (``cpu``, a ``cpu_label``), else of that method's on any, else of every method's
+    on this kind, else of all; None before any. A suite's methods can differ several times over in cost (DP's
+    image encoder), and so can two machines."""
+    whole = [r for r in records if ran_in_one_go(r)]
+    here = [r for r in whole if cpu_label(r.get("machine", {})) == cpu]
+    for pool in ([r for r in here if r["method"] == method], [r for r in whole if r["method"] == method], here, whole):
+        if pool:
+            return statistics.median(r["cell_seconds"] for r in pool)
+    return None
 
 
 def cpu_label(machine: dict[str, Any]) -> str:

@@ -279,7 +279,8 @@ def _bench_arguments(p: argparse.ArgumentParser) -> None:
                    "door-open__BridgePolicy__seed0; --list names them")
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2", help="cross the cells with config values")
     p.add_argument("--limit", type=int, help="run at most this many cells now")
-    p.add_argument("--minutes", type=float, help="start no cell that would end (at the median cell time so far) "
+    p.add_argument("--minutes", type=float, help="start no cell that would end (at the median time so far of its "
+                   "method's cells, this CPU's where there are some) "
                    "more than this many minutes from now")
     p.add_argument("--jobs", type=int, help="cells run at once, each in a process of its own (default: the cores "
                    "over the cells' threads: one at a time for cpu8, two on two cores for the fast path's suites)")
@@ -304,7 +305,8 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _bench_list(suite, rows: list[dict]) -> int:
-    from bridgepolicy.bench import CellCosts, bf16_emulation_warning, cell_config
+    from bridgepolicy.bench import CellCosts, bf16_emulation_warning, cell_config, cpu_label, expected_cell_seconds, \
+        this_cpu
 
     for r in rows:
         detail = ""
@@ -316,13 +318,19 @@ def _bench_list(suite, rows: list[dict]) -> int:
             detail = f"newest checkpoint at step {r['step']}"
         print(f"{r['state']:8s} {r['cell']:45s} {detail}".rstrip())
     done = [r["record"] for r in rows if r["state"] == "done"]
-    cost = CellCosts.of(done)  # its medians are of trained cells only
-    left = sum(r["state"] != "done" and not r["eval_only"] for r in rows)
+    to_do = [r["spec"] for r in rows if r["state"] != "done" and not r["eval_only"]]
+    left = len(to_do)
     evals_left = sum(r["state"] != "done" and r["eval_only"] for r in rows)
     eta = ""
-    if cost.median_cell_seconds is not None and left:
-        eta = (f"; at the median cell time so far ({cost.median_cell_seconds / 60:.1f} min), about "
-               f"{cost.hours_for(left):.1f} h to go for the {left} cells to train")
+    cpu = cpu_label(this_cpu())
+    seconds = [expected_cell_seconds(done, c.method, cpu) for c in to_do]
+    if to_do and None not in seconds:
+        # as many at once as the cells done ran; a method with no cell done yet is counted at the median of all
+        unseen = sorted({c.method for c in to_do} - {r["method"] for r in done})
+        hours = sum(seconds) / CellCosts.of(done).cells_at_once / 3600
+        eta = (f"; at the median time so far of each method's cells (this CPU's where it has some), about "
+               f"{hours:.1f} h to go for the {left} cells to train"
+               + (f" ({', '.join(unseen)}: none done yet, counted at the median of all)" if unseen else ""))
     if evals_left:
         eta += f", and {evals_left} evaluation-only cells"
     print(f"suite {suite.name}: {len(done)} of {len(rows)} cells done{eta}")
