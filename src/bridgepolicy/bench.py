@@ -415,7 +415,8 @@ def this_cpu() -> dict[str, Any]:
 
     from bridgepolicy.bf16 import cpu_has_bf16
 
-    return {"cpu": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(), "bf16_units": cpu_has_bf16()}
+    return {"cpu": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "bf16_units": cpu_has_bf16()}
 
 
 def cpu_model() -> str:
@@ -703,7 +704,6 @@ class CellCosts:
             precisions=sorted({r["config"].get("precision", "fp32") for r in records if "config" in r}) or ["fp32"],
             cpu_models=dict(collections.Counter(cpu_label(r.get("machine", {})) for r in records).most_common()),
         )
-
 
 
 def expected_cell_seconds(records: list[dict[str, Any]], method: str, cpu: str) -> float | None:
