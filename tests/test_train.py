@@ -423,7 +423,8 @@ def test_bf16_on_a_cpu_without_bf16_units_warns_that_it_gains_nothing_there(demo
 
     cfg = dict(steps=1, eval={"final": False})
     monkeypatch.setattr(bf16_module, "cpu_has_bf16", lambda: False)
-    with pytest.warns(UserWarning, match=r"precision=bf16-encoders on a CPU without bfloat16 units .* no faster than fp32"):
+    warning = r"precision=bf16-encoders on a CPU without bfloat16 units .* no faster than fp32"
+    with pytest.warns(UserWarning, match=warning):
         train(tiny(demos, tmp_path / "emulated", precision="bf16-encoders", **cfg))
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
