@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import functools
 from typing import Any
 
 import torch
@@ -30,9 +31,15 @@ backward are ``mm`` and ``addmm`` (``bmm`` and ``baddbmm`` with a batch), a conv
 and ``convolution_backward``."""
 
 
+@functools.cache
 def cpu_has_bf16() -> bool:
-    """Whether this CPU multiplies bfloat16 in hardware (AVX512-BF16 or AMX)."""
+    """Whether this CPU multiplies bfloat16 in hardware (AVX512-BF16 or AMX); asked once (every training step asks)."""
     return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+
+
+def lacks_bf16_units(device_type: str) -> bool:
+    """Whether bf16 autocast on ``device_type`` runs on a CPU without bf16 units."""
+    return device_type == "cpu" and not cpu_has_bf16()
 
 
 def _floats(tree: Any) -> list[torch.Tensor]:
@@ -67,11 +74,11 @@ class Float32Products(TorchDispatchMode):
 def bf16_products(device_type: str, enabled: bool = True) -> contextlib.AbstractContextManager:
     """What to run a bf16-autocast forward and its backward inside: ``Float32Products`` on a CPU without bf16 units
     (when ``enabled``), else nothing."""
-    if enabled and device_type == "cpu" and not cpu_has_bf16():
+    if enabled and lacks_bf16_units(device_type):
         return Float32Products()
     return contextlib.nullcontext()
 
 
 def bf16_emulated(precision: str, device_type: str) -> bool:
     """Whether a run at ``precision`` on ``device_type`` would autocast to bfloat16 on a CPU without bf16 units."""
-    return precision != "fp32" and device_type == "cpu" and not cpu_has_bf16()
+    return precision != "fp32" and lacks_bf16_units(device_type)
