@@ -2,13 +2,14 @@
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from bridgepolicy.bench import (SUITES, CellCosts, cells, cpu_label, expected_cell_seconds, get_suite, only, run_suite,
-                               shard)
+                               shard, this_cpu)
 from bridgepolicy.configs import parse_sweep
 from bridgepolicy.bench_report import default_report_path, paper_results
 from bridgepolicy.cli import main
@@ -61,23 +62,40 @@ def test_cell_costs_count_only_cells_that_ran_in_one_go_in_their_medians():
     assert cost.cpu_models == {"": 4}  # files that do not name their CPU
 
 
-def test_a_cells_expected_time_is_its_methods_on_this_kind_of_cpu_where_there_are_some():
+def test_a_cells_expected_time_is_its_methods_on_this_cpu_then_this_kind_then_any():
     fast, slow = {"cpu": "X", "cpu_capability": "AVX512", "bf16_units": True}, {"cpu": "X", "cpu_capability": "AVX2"}
+    # two AVX2 machines of one model name; only their cpu_id tells them apart, and only newer files have one
+    slow_a, slow_b = {**slow, "cpu_id": "AuthenticAMD 23/49/0"}, {**slow, "cpu_id": "AuthenticAMD 25/1/1"}
 
     def rec(method, seconds, machine, steps_this_run=10):
         return {"method": method, "cell_seconds": seconds, "steps_this_run": steps_this_run, "config": {"steps": 10},
                 "machine": machine}
 
     records = [rec("DP", 3000, fast), rec("DP", 5000, fast), rec("DP", 9000, slow), rec("DP3", 600, fast),
-               rec("DP3", 900, slow), rec("DP3", 1, slow, steps_this_run=3)]  # the last resumed: left out
-    here, elsewhere = cpu_label(slow), cpu_label(fast)
-    assert here == "X (AVX2, no bf16 units)"
-    assert expected_cell_seconds(records, "DP", here) == 9000  # DP's on this kind of CPU
-    assert expected_cell_seconds(records, "DP", elsewhere) == 4000
-    assert expected_cell_seconds(records, "DP", "another CPU") == 5000  # DP's on any
-    assert expected_cell_seconds(records, "VITA", here) == 4950  # every method's on this kind
-    assert expected_cell_seconds(records, "VITA", "another CPU") == 3000  # every method's on any
-    assert expected_cell_seconds([], "DP", here) is None
+               rec("DP3", 900, slow), rec("DP3", 1, slow, steps_this_run=3),  # the last resumed: left out
+               rec("VITA", 2400, slow_a), rec("VITA", 800, slow_b), rec("VITA", 900, slow_b)]
+    assert cpu_label(slow) == cpu_label(slow_a) == "X (AVX2, no bf16 units)"
+    assert expected_cell_seconds(records, "DP", slow) == 9000  # DP's on this kind of CPU
+    assert expected_cell_seconds(records, "DP", slow_b) == 9000  # no DP file names this cpu_id: this kind's
+    assert expected_cell_seconds(records, "DP", fast) == 4000
+    assert expected_cell_seconds(records, "DP", {"cpu": "Y"}) == 5000  # DP's on any
+    assert expected_cell_seconds(records, "VITA", slow_b) == 850  # VITA's on this very CPU
+    assert expected_cell_seconds(records, "VITA", slow_a) == 2400
+    assert expected_cell_seconds(records, "VITA", slow) == 900  # VITA's on this kind, both machines
+    assert expected_cell_seconds(records, "Simple DP3", slow_b) == 850  # every method's on this very CPU
+    assert expected_cell_seconds(records, "Simple DP3", slow) == 900  # every method's on this kind
+    assert expected_cell_seconds(records, "Simple DP3", {"cpu": "Y"}) == 1650  # every method's on any
+    assert expected_cell_seconds([], "DP", slow) is None
+
+
+def test_this_cpu_names_the_model_and_its_family_numbers():
+    machine = this_cpu()
+    assert machine["cpu"] and isinstance(machine["bf16_units"], bool)
+    info = Path("/proc/cpuinfo")
+    if info.is_file() and "cpu family" in info.read_text():  # x86 Linux: "GenuineIntel 6/106/6"
+        assert re.fullmatch(r"\S+ \d+/\d+/\d+", machine["cpu_id"]), machine["cpu_id"]
+    else:
+        assert machine["cpu_id"] == ""
 
 
 def test_each_suite_has_a_report_of_its_own():

@@ -409,26 +409,40 @@ def _provenance(at_once: int) -> dict[str, Any]:
 
 
 def this_cpu() -> dict[str, Any]:
-    """This machine's CPU as a result file's ``machine`` names it: its model, torch's vector capability and
-    whether it multiplies bfloat16 in hardware."""
+    """This machine's CPU as a result file's ``machine`` names it: its model, its vendor, family, model and
+    stepping numbers (``cpu_id``: a virtual machine's model name can hide which generation it is), torch's vector
+    capability and whether it multiplies bfloat16 in hardware."""
     import torch
 
     from bridgepolicy.bf16 import cpu_has_bf16
 
-    return {"cpu": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+    return {"cpu": cpu_model(), "cpu_id": cpu_id(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "bf16_units": cpu_has_bf16()}
+
+
+def _cpuinfo() -> dict[str, str]:
+    """The first processor's fields in /proc/cpuinfo (empty where there is none)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            text = f.read().split("\n\n", 1)[0]
+    except OSError:
+        return {}
+    return {k.strip(): v.strip() for k, _, v in (line.partition(":") for line in text.splitlines()) if _}
 
 
 def cpu_model() -> str:
     """The CPU's model name (/proc/cpuinfo on Linux), or what the platform says."""
     import platform
 
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")),
-                        platform.processor())
-    except OSError:
-        return platform.processor() or platform.machine()
+    return _cpuinfo().get("model name") or platform.processor() or platform.machine()
+
+
+def cpu_id() -> str:
+    """The CPU's vendor, family, model and stepping ("AuthenticAMD 25/1/1"); "" where /proc/cpuinfo is absent."""
+    info = _cpuinfo()
+    if "cpu family" not in info:
+        return ""
+    return f"{info.get('vendor_id', '?')} {info['cpu family']}/{info.get('model', '?')}/{info.get('stepping', '?')}"
 
 
 def _write_record(results_dir: Path, cell: Cell, record: dict[str, Any]) -> None:
@@ -620,11 +634,11 @@ def _run_cells(suite: Suite, numbered: list[tuple[int, Cell]], total: int, resul
     """Run cells (numbered k of ``total``) one after the other until the deadline would be passed; their
     records are appended to ``done`` as they finish (returned)."""
     finished, done = load_results(results_dir), [] if done is None else done
-    cpu = cpu_label(this_cpu()) if deadline is not None else ""
+    machine = this_cpu() if deadline is not None else {}
     for i, (k, cell) in enumerate(numbered):
         if deadline is not None:
             left = deadline - time.time()
-            need = expected_cell_seconds(finished, cell.method, cpu) or 0.0
+            need = expected_cell_seconds(finished, cell.method, machine) or 0.0
             if need >= left:
                 n = len(numbered) - i
                 what = f"stopping with {n} cell{'s' * (n != 1)} to do" if at_once == 1 else f"skipping cell {k}/{total}"
@@ -706,14 +720,20 @@ class CellCosts:
         )
 
 
-def expected_cell_seconds(records: list[dict[str, Any]], method: str, cpu: str) -> float | None:
-    """What a cell of ``method`` should take, from the finished cells that ran in one go: the median of that
-    method's on this kind of CPU (``cpu``, a ``cpu_label``), else of that method's on any, else of every method's
-    on this kind, else of all; None before any. A suite's methods can differ several times over in cost (DP's
-    image encoder), and so can two machines."""
+def expected_cell_seconds(records: list[dict[str, Any]], method: str, machine: dict[str, Any]) -> float | None:
+    """What a cell of ``method`` should take on ``machine`` (a ``this_cpu()``), from the finished cells that ran
+    in one go: the median of that method's on the same CPU (its ``cpu_id`` too, where both files name one: two
+    machines can share a model name and differ in speed), else on this kind of CPU (``cpu_label``), else on any;
+    then likewise of every method's; None before any. A suite's methods can differ several times over in cost
+    (DP's image encoder), and so can two machines."""
     whole = [r for r in records if ran_in_one_go(r)]
-    here = [r for r in whole if cpu_label(r.get("machine", {})) == cpu]
-    for pool in ([r for r in here if r["method"] == method], [r for r in whole if r["method"] == method], here, whole):
+    label, cpu_id = cpu_label(machine), machine.get("cpu_id")
+    same_kind = [r for r in whole if cpu_label(r.get("machine", {})) == label]
+    same_cpu = [r for r in same_kind if cpu_id and r["machine"].get("cpu_id") == cpu_id]
+    for pool in (same_cpu, same_kind, whole):
+        if mine := [r for r in pool if r["method"] == method]:
+            return statistics.median(r["cell_seconds"] for r in mine)
+    for pool in (same_cpu, same_kind, whole):
         if pool:
             return statistics.median(r["cell_seconds"] for r in pool)
     return None

@@ -305,8 +305,7 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _bench_list(suite, rows: list[dict]) -> int:
-    from bridgepolicy.bench import CellCosts, bf16_emulation_warning, cell_config, cpu_label, expected_cell_seconds, \
-        this_cpu
+    from bridgepolicy.bench import CellCosts, bf16_emulation_warning, cell_config, expected_cell_seconds, this_cpu
 
     for r in rows:
         detail = ""
@@ -322,8 +321,8 @@ def _bench_list(suite, rows: list[dict]) -> int:
     left = len(to_do)
     evals_left = sum(r["state"] != "done" and r["eval_only"] for r in rows)
     eta = ""
-    cpu = cpu_label(this_cpu())
-    seconds = [expected_cell_seconds(done, c.method, cpu) for c in to_do]
+    machine = this_cpu()
+    seconds = [expected_cell_seconds(done, c.method, machine) for c in to_do]
     if to_do and None not in seconds:
         # as many at once as the cells done ran; a method with no cell done yet is counted at the median of all
         unseen = sorted({c.method for c in to_do} - {r["method"] for r in done})
