@@ -420,14 +420,16 @@ def this_cpu() -> dict[str, Any]:
             "bf16_units": cpu_has_bf16()}
 
 
+@functools.cache
 def _cpuinfo() -> dict[str, str]:
-    """The first processor's fields in /proc/cpuinfo (empty where there is none)."""
+    """The first processor's fields in /proc/cpuinfo (empty where there is none); read once."""
     try:
         with open("/proc/cpuinfo") as f:
             text = f.read().split("\n\n", 1)[0]
     except OSError:
         return {}
-    return {k.strip(): v.strip() for k, _, v in (line.partition(":") for line in text.splitlines()) if _}
+    fields = (line.partition(":") for line in text.splitlines())
+    return {key.strip(): value.strip() for key, colon, value in fields if colon}
 
 
 def cpu_model() -> str:
@@ -730,10 +732,8 @@ def expected_cell_seconds(records: list[dict[str, Any]], method: str, machine: d
     label, cpu_id = cpu_label(machine), machine.get("cpu_id")
     same_kind = [r for r in whole if cpu_label(r.get("machine", {})) == label]
     same_cpu = [r for r in same_kind if cpu_id and r["machine"].get("cpu_id") == cpu_id]
-    for pool in (same_cpu, same_kind, whole):
-        if mine := [r for r in pool if r["method"] == method]:
-            return statistics.median(r["cell_seconds"] for r in mine)
-    for pool in (same_cpu, same_kind, whole):
+    pools = [same_cpu, same_kind, whole]
+    for pool in [[r for r in p if r["method"] == method] for p in pools] + pools:
         if pool:
             return statistics.median(r["cell_seconds"] for r in pool)
     return None
