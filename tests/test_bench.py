@@ -170,6 +170,24 @@ def test_a_suite_runs_skips_finished_cells_and_reports(tmp_path, capsys):
         assert f"| {r['final_success_rate']:.2f} (n=1) |" in row
 
 
+def test_a_cell_whose_own_pace_would_pass_the_minutes_stops_with_its_checkpoint_and_a_rerun_resumes_it(
+        tmp_path, capsys):
+    root, cell = tmp_path / "bench", "reach__BridgePolicy__seed0__steps=40"
+    args = ["bench", "--suite", "smoke", "--root", str(root), "--cell", cell, "--sweep", "steps=40"]
+    # nothing says how long a cell takes, so it starts; at its first look (step 25) the time is up
+    assert main([*args, "--minutes", "0.0001"]) == 0
+    out = capsys.readouterr().out
+    assert f"bench smoke: cell 1/1 {cell} stopped at step 25 of 40: at this run's pace the rest would take" in out
+    assert out.rstrip().endswith("its checkpoint stays (a rerun resumes it)")
+    assert not list((root / "results" / "smoke").glob("*.json"))
+    assert main([*args, "--list"]) == 0
+    assert capsys.readouterr().out.splitlines()[0].split() == ["started", cell, "newest", "checkpoint", "at", "step",
+                                                               "25"]
+    assert main(args) == 0
+    rec = json.loads((root / "results" / "smoke" / f"{cell}.json").read_text())
+    assert rec["config"]["steps"] == 40 and rec["steps_this_run"] == 15  # resumed at step 25
+
+
 def test_an_env_sweep_collects_its_own_demonstrations_and_evaluates_in_their_environment(tmp_path, capsys):
     root = tmp_path / "bench"
     args = ["bench", "--suite", "smoke", "--root", str(root), "--cell", "reach__BridgePolicy__seed0"]

@@ -18,7 +18,9 @@ from bridgepolicy.data.dataset import load_dataset, write_dataset
 from bridgepolicy.envs.metaworld import MetaWorldConfig
 from bridgepolicy.evaluate import env_config_for, evaluate, wilson_interval
 from bridgepolicy.policies import BridgePolicy
-from bridgepolicy.train import latest_checkpoint, load_trained, preset, train
+from bridgepolicy.train import (
+    PACE_FROM, PACE_STEPS, WouldOverrun, evaluations_left, latest_checkpoint, load_trained, preset, seconds_to_finish, train,
+)
 
 TINY_POLICY = dict(
     unet=dict(down_dims=[16, 32], step_embed_dim=16),
@@ -131,6 +133,36 @@ def test_a_killed_run_resumes_to_the_same_weights_as_an_uninterrupted_one(demos,
     b = load_file(str(tmp_path / "killed" / "policy" / "model.safetensors"))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert [h["loss"] for h in resumed.history] == [h["loss"] for h in full.history]
+
+
+def test_a_run_that_would_end_after_finish_by_stops_with_its_checkpoint_and_resumes_to_the_same_weights(
+        demos, tmp_path):
+    import time
+
+    steps, looks_at = 40, PACE_FROM + PACE_STEPS
+    full = train(tiny(demos, tmp_path / "full", steps=steps, eval={"final": False}))
+    with pytest.raises(WouldOverrun) as stop:  # the time is already up: it stops at its first look
+        train(tiny(demos, tmp_path / "late", steps=steps, eval={"final": False}), finish_by=time.time())
+    assert (stop.value.step, stop.value.total, looks_at) == (25, 40, 25) and stop.value.needs_seconds > 0
+    assert str(stop.value).startswith("stopped at step 25 of 40: at this run's pace the rest would take about ")
+    assert latest_checkpoint(tmp_path / "late").name == "step_0000025"  # odd: written as it stopped
+    assert not (tmp_path / "late" / "policy").exists()
+    resumed = train(tiny(demos, tmp_path / "late", steps=steps, eval={"final": False}), resume=True,
+                    finish_by=time.time() + 3600)  # time enough: it runs to the end
+    a = load_file(str(tmp_path / "full" / "policy" / "model.safetensors"))
+    b = load_file(str(tmp_path / "late" / "policy" / "model.safetensors"))
+    assert resumed.steps == steps and all(torch.equal(a[k], b[k]) for k in a)
+    assert [h["loss"] for h in resumed.history] == [h["loss"] for h in full.history]
+
+
+def test_the_time_a_run_needs_counts_its_steps_and_evaluations_left():
+    # cpu8: 2000 steps, an evaluation every 200 and a final one
+    assert evaluations_left(0, 2000, 200, final=True) == 10  # steps 200, ..., 1800 and the final
+    assert evaluations_left(200, 2000, 200, final=True) == 9
+    assert evaluations_left(1999, 2000, 200, final=False) == 0
+    assert evaluations_left(25, 40, 0, final=True) == 1
+    assert seconds_to_finish(25, 2000, 2.5, 10, None) == 4937.5  # no evaluation timed yet: steps only
+    assert seconds_to_finish(200, 2000, 2.5, 9, 60.0) == 4500 + 540
 
 
 def test_a_resume_survives_a_damaged_latest_pointer_and_its_logs_end_where_its_checkpoint_ends(

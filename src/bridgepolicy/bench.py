@@ -343,18 +343,18 @@ def cell_config(suite: Suite, cell: Cell, data: Path | str = "", out: Path | str
 
 
 def run_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_dir: Path, at_once: int = 1,
-             write: bool = True) -> dict[str, Any]:
+             write: bool = True, finish_by: float | None = None) -> dict[str, Any]:
     """Train and evaluate one cell and write its result file (unless ``write`` is False); ``at_once`` is how
     many cells share the machine meanwhile (recorded: a cell's seconds depend on it). An evaluation-only
-    cell goes to ``run_eval_cell``."""
+    cell goes to ``run_eval_cell``. ``finish_by``: ``train``'s (its ``WouldOverrun`` passes through)."""
     from bridgepolicy.train import train
 
     if cell.eval_only:
-        return run_eval_cell(suite, cell, results_dir, data_dir, work_dir, at_once)
+        return run_eval_cell(suite, cell, results_dir, data_dir, work_dir, at_once, finish_by)
     t0, started = time.perf_counter(), time.time()
     data = cell_dataset(suite, cell, data_dir)
     config = cell_config(suite, cell, data, work_dir / cell.id)
-    result = train(config, resume=True)
+    result = train(config, resume=True, finish_by=finish_by)
     summary = result.summary
     record = {
         **_cell_record(suite, cell, config, data),
@@ -472,8 +472,8 @@ def eval_values(cell: Cell) -> dict[str, Any]:
     return {k.removeprefix("policy."): v for k, v in cell.sweep}
 
 
-def run_eval_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_dir: Path, at_once: int = 1
-                  ) -> dict[str, Any]:
+def run_eval_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, work_dir: Path, at_once: int = 1,
+                  finish_by: float | None = None) -> dict[str, Any]:
     """Evaluate the final policy of ``cell.source`` with the cell's policy values (``policy.nfe=5``, say) on
     the source's evaluation episodes, and write the cell's result file. A source whose policy is gone (a new
     machine) is trained again first; its result file, if any, is left as it is, and the record gives the final
@@ -487,7 +487,7 @@ def run_eval_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, w
     source = cell.source
     if needs_training(cell, work_dir):  # run_suite trains it beforehand; this is for a cell run on its own
         run_cell(suite, source, results_dir, data_dir, work_dir, at_once,
-                 write=not result_path(results_dir, source).exists())
+                 write=not result_path(results_dir, source).exists(), finish_by=finish_by)
     source_summary = json.loads((work_dir / source.id / "summary.json").read_text())
     data = cell_dataset(suite, source, data_dir)
     config = cell_config(suite, cell, data, work_dir / cell.id)
@@ -567,8 +567,10 @@ def run_suite(
 
     ``minutes`` bounds the run for a machine lent for a while: a cell starts only if, at the median time of
     the suite's cells of its method done so far (``expected_cell_seconds``), it would end within that many
-    minutes of the start (before any cell is done, a cell starts while time is left). Stopping between cells
-    loses nothing."""
+    minutes of the start (before any cell is done, a cell starts while time is left), and a cell that started
+    stops, its checkpoint written, as soon as its own pace says it would not (``train``'s ``finish_by``: a
+    method with no cell done yet, or a machine slower than the ones before). Stopping between cells loses
+    nothing; a cell stopped so resumes from its checkpoint on this machine."""
     chosen = shard(only(cells(suite, sweep), cell_ids), shard_spec)
     todo = [c for c in chosen if not result_path(results_dir, c).exists()]
     todo = todo[:limit] if limit else todo
@@ -635,6 +637,8 @@ def _run_cells(suite: Suite, numbered: list[tuple[int, Cell]], total: int, resul
                done: list[dict] | None = None) -> list[dict]:
     """Run cells (numbered k of ``total``) one after the other until the deadline would be passed; their
     records are appended to ``done`` as they finish (returned)."""
+    from bridgepolicy.train import WouldOverrun
+
     finished, done = load_results(results_dir), [] if done is None else done
     machine = this_cpu() if deadline is not None else {}
     for i, (k, cell) in enumerate(numbered):
@@ -650,7 +654,12 @@ def _run_cells(suite: Suite, numbered: list[tuple[int, Cell]], total: int, resul
         again = result_path(results_dir, cell).exists()  # a source trained again for its policy only
         print(f"bench {suite.name}: cell {k}/{total} {cell.id}" + (" (trained again for its policy; its result "
                                                                   "file stays)" if again else ""), flush=True)
-        rec = run_cell(suite, cell, results_dir, data_dir, work_dir, at_once, write=not again)
+        try:
+            rec = run_cell(suite, cell, results_dir, data_dir, work_dir, at_once, write=not again, finish_by=deadline)
+        except WouldOverrun as e:
+            print(f"bench {suite.name}: cell {k}/{total} {cell.id} {e}; its checkpoint stays (a rerun resumes it)"
+                  + (f", and {len(numbered) - i - 1} more not started" if len(numbered) - i - 1 else ""), flush=True)
+            break
         best = rec["best5_success_rate"]
         print(f"  {'' if at_once == 1 else f'cell {k}: '}final {rec['final_success_rate']:.2f}  "
               + (f"best5 {best:.2f}  " if best is not None else "") + f"{rec['cell_seconds']:.0f} s", flush=True)

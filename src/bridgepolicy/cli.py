@@ -280,8 +280,8 @@ def _bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2", help="cross the cells with config values")
     p.add_argument("--limit", type=int, help="run at most this many cells now")
     p.add_argument("--minutes", type=float, help="start no cell that would end (at the median time so far of its "
-                   "method's cells, this CPU's where there are some) "
-                   "more than this many minutes from now")
+                   "method's cells, this CPU's where there are some) more than this many minutes from now, and "
+                   "stop one whose own pace says it would (its checkpoint kept: a rerun here resumes it)")
     p.add_argument("--jobs", type=int, help="cells run at once, each in a process of its own (default: the cores "
                    "over the cells' threads: one at a time for cpu8, two on two cores for the fast path's suites)")
     p.add_argument("--list", action="store_true", help="print where each cell stands (done, started, todo); run nothing")

@@ -8,6 +8,8 @@
   weights as an uninterrupted run on CPU.
 * Checkpoints are folders written under a temporary name and renamed into place; ``latest`` (a one-line
   file replaced atomically) names the newest complete one.
+* ``finish_by`` (a wall-clock time) stops a run that, at its own pace, would end after it: checked once its
+  first steps are timed and again after each evaluation; the run's checkpoint is written before it stops.
 * Under ``torchrun`` the model is wrapped in DistributedDataParallel; each rank takes its share of every
   global batch, the normaliser is fitted from the same data on every rank, and only rank 0 writes.
 """
@@ -304,13 +306,42 @@ def _windows(config: TrainConfig, data: Demonstrations | WindowSource, policy: P
     return WindowDataset(data, episodes=train_eps, keys=keys, **policy.config.windows), val
 
 
+PACE_FROM, PACE_STEPS = 5, 20  # finish_by's first look: the pace of steps 6-25 of a run (the first warm up)
+
+
+class WouldOverrun(RuntimeError):
+    """``train(finish_by=...)`` stopped a run that, at its pace so far, would end after ``finish_by``. The
+    checkpoint of the step it stopped at is written: ``resume=True`` continues from there."""
+
+    def __init__(self, step: int, total: int, needs_seconds: float, left_seconds: float):
+        self.step, self.total, self.needs_seconds, self.left_seconds = step, total, needs_seconds, left_seconds
+        super().__init__(f"stopped at step {step} of {total}: at this run's pace the rest would take about "
+                         f"{needs_seconds / 60:.1f} min and {max(left_seconds, 0) / 60:.1f} min are left")
+
+
+def seconds_to_finish(step: int, total: int, seconds_per_step: float, evals_left: int,
+                      seconds_per_eval: float | None) -> float:
+    """The rest of a run at its pace: the steps left, and the evaluations left (the periodic ones and the
+    final one) at what one took so far (nothing for them before one has run)."""
+    return (total - step) * seconds_per_step + evals_left * (seconds_per_eval or 0.0)
+
+
+def evaluations_left(step: int, total: int, eval_every: int, final: bool) -> int:
+    """The periodic evaluations after ``step`` (every ``eval_every`` steps, none at ``total``) and the final one."""
+    periodic = ((total - 1) // eval_every - step // eval_every) if eval_every and step < total else 0
+    return max(periodic, 0) + int(final)
+
+
 def train(config: TrainConfig, resume: bool = False, data: Demonstrations | WindowSource | None = None,
-          overwrite: bool = False) -> TrainResult:
+          overwrite: bool = False, finish_by: float | None = None) -> TrainResult:
     """Train ``config.head`` on ``config.dataset`` (or on ``data`` in memory: a ``Demonstrations`` or any
     window source with ``len``, ``batch(indices)`` and ``normalizer_stats()``); returns the EMA policy.
 
     ``resume`` continues the run in ``config.out`` from its newest complete checkpoint (a new run if it has
-    none). Without it, a folder that holds another run is refused unless ``overwrite`` says to replace it."""
+    none). Without it, a folder that holds another run is refused unless ``overwrite`` says to replace it.
+
+    ``finish_by`` (a ``time.time()``) raises ``WouldOverrun`` once the run's pace says that it would end later:
+    after its first ``PACE_FROM + PACE_STEPS`` steps and after each periodic evaluation (single process only)."""
     from tqdm import tqdm
 
     out = Path(config.out)
@@ -322,6 +353,8 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
             _clear_run(out)
 
     rank, world = _dist_setup()
+    if finish_by is not None and world > 1:
+        raise ValueError(f"finish_by is for a single process, got {world} (each would judge its own pace)")
     if config.batch_size % world:
         raise ValueError(f"batch_size {config.batch_size} must be divisible by the number of processes {world}")
     if config.threads:
@@ -381,7 +414,24 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
     bar = tqdm(total=total, initial=step, desc=f"train {config.head}", disable=not (config.progress and rank == 0))
     t0 = time.perf_counter()
     eval_seconds = 0.0  # periodic evaluations, kept out of the training time
+    pace_t0 = pace_evals = None  # finish_by's clock: from step start_step + PACE_FROM, evaluations left out
+    evals_this_run = 0
     epoch_order = None
+
+    def save() -> None:
+        if rank == 0:
+            if val_dataset is not None:
+                writer.log({"step": step, "val/loss": validation_loss(policy, val_dataset, config, device)})
+            state = {
+                "step": step, "model": policy.state_dict(), "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(), "ema": ema.state_dict(), "history": history,
+                "evaluations": evaluations,
+            }
+            written = _write_checkpoint(ckpt_dir, step, state, _ema_policy(policy, ema, config), config)
+            _prune(ckpt_dir, config.keep_checkpoints, written)
+        if world > 1:
+            dist.barrier()
+
     policy.train()
     while step < total:
         epoch, pos = divmod(step, steps_per_epoch)
@@ -410,19 +460,24 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
             writer.log({"step": step, "eval/success_rate": ev["success_rate"]})
             policy.train()
             eval_seconds += time.perf_counter() - t_eval
-        if step % config.checkpoint_every == 0 or step == total:
-            if rank == 0:
-                if val_dataset is not None:
-                    writer.log({"step": step, "val/loss": validation_loss(policy, val_dataset, config, device)})
-                state = {
-                    "step": step, "model": policy.state_dict(), "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict(), "ema": ema.state_dict(), "history": history,
-                    "evaluations": evaluations,
-                }
-                written = _write_checkpoint(ckpt_dir, step, state, _ema_policy(policy, ema, config), config)
-                _prune(ckpt_dir, config.keep_checkpoints, written)
-            if world > 1:
-                dist.barrier()
+            evals_this_run += 1
+        saved = step % config.checkpoint_every == 0 or step == total
+        if saved:
+            save()
+        if finish_by is not None and step < total:
+            if step - start_step == PACE_FROM:
+                pace_t0, pace_evals = time.perf_counter(), eval_seconds
+            elif pace_t0 is not None and (step - start_step == PACE_FROM + PACE_STEPS or periodic):
+                pace = (time.perf_counter() - pace_t0 - (eval_seconds - pace_evals)) / (step - start_step - PACE_FROM)
+                evals_left = evaluations_left(step, total, eval_every, config.eval.final)
+                needs = seconds_to_finish(step, total, pace, evals_left,
+                                          eval_seconds / evals_this_run if evals_this_run else None)
+                if needs > (left := finish_by - time.time()):
+                    if not saved:
+                        save()
+                    bar.close()
+                    writer.close()
+                    raise WouldOverrun(step, total, needs, left)
     bar.close()
     seconds = time.perf_counter() - t0 - eval_seconds
     final_policy = _ema_policy(policy, ema, config).eval()
