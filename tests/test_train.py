@@ -19,7 +19,8 @@ from bridgepolicy.envs.metaworld import MetaWorldConfig
 from bridgepolicy.evaluate import env_config_for, evaluate, wilson_interval
 from bridgepolicy.policies import BridgePolicy
 from bridgepolicy.train import (
-    PACE_FROM, PACE_STEPS, WouldOverrun, evaluations_left, latest_checkpoint, load_trained, preset, seconds_to_finish, train,
+    PACE_FROM, PACE_STEPS, WouldOverrun, evaluations_left, latest_checkpoint, load_trained, preset,
+    seconds_to_finish, train,
 )
 
 TINY_POLICY = dict(
@@ -153,6 +154,22 @@ def test_a_run_that_would_end_after_finish_by_stops_with_its_checkpoint_and_resu
     b = load_file(str(tmp_path / "late" / "policy" / "model.safetensors"))
     assert resumed.steps == steps and all(torch.equal(a[k], b[k]) for k in a)
     assert [h["loss"] for h in resumed.history] == [h["loss"] for h in full.history]
+
+
+def test_train_minutes_stops_a_run_that_would_end_late_with_exit_status_3_and_names_how_to_go_on(
+        demos, tmp_path, capsys):
+    out = tmp_path / "run"
+    tiny_unet = ["--set", "policy.unet.down_dims=[16,32]", "--set", "policy.unet.step_embed_dim=16",
+                 "--set", "batch_size=16", "--set", "progress=false"]
+    args = ["train", "--dataset", str(demos), "--steps", "30", "--out", str(out), "--no-eval", *tiny_unet]
+    assert main([*args, "--minutes", "0"]) == 2
+    assert "--minutes must be a positive number of minutes, got 0" in capsys.readouterr().err
+    assert main([*args, "--minutes", "1e-6"]) == 3
+    printed = capsys.readouterr().out
+    assert printed.startswith("train: stopped at step 25 of 30: at this run's pace the rest would take about ")
+    assert printed.rstrip().endswith(f"(--minutes 1e-06); its checkpoint is written: continue with --resume "
+                                     f"--out {out}")
+    assert latest_checkpoint(out).name == "step_0000025"
 
 
 def test_the_time_a_run_needs_counts_its_steps_and_evaluations_left():

@@ -175,14 +175,18 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
     p.add_argument("--overwrite", action="store_true", help="replace the run that --out holds (default: refuse)")
     p.add_argument("--no-eval", action="store_true", help="skip the final evaluation in the simulator")
+    p.add_argument("--minutes", type=float, help="stop, with a checkpoint and exit status 3, as soon as the run's "
+                   "own pace says it would end later than this many minutes from now (continue with --resume)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config value, e.g. --set lr=3e-4 --set policy.unet=simple --set eval.episodes=5")
 
 
 @command("train", "train a policy head on a demonstration dataset", _train_arguments)
 def _train(args: argparse.Namespace) -> int:
+    import time
+
     from bridgepolicy.configs import parse_assignments
-    from bridgepolicy.train import preset, train
+    from bridgepolicy.train import WouldOverrun, preset, train
 
     overrides = parse_assignments(args.set)
     for key in ("dataset", "head", "steps", "out", "seed"):
@@ -192,7 +196,16 @@ def _train(args: argparse.Namespace) -> int:
         overrides.setdefault("eval", {})["final"] = False
     if args.resume and args.overwrite:
         raise ValueError("--resume continues the run in --out and --overwrite replaces it: pass one of them")
-    result = train(preset(args.preset, **overrides), resume=args.resume, overwrite=args.overwrite)
+    config = preset(args.preset, **overrides)
+    if args.minutes is not None and not args.minutes > 0:
+        raise ValueError(f"--minutes must be a positive number of minutes, got {args.minutes:g}")
+    finish_by = None if args.minutes is None else time.time() + 60 * args.minutes
+    try:
+        result = train(config, resume=args.resume, overwrite=args.overwrite, finish_by=finish_by)
+    except WouldOverrun as e:
+        print(f"train: {e} (--minutes {args.minutes:g}); its checkpoint is written: continue with --resume --out "
+              f"{config.out}", flush=True)
+        return 3
     print(json.dumps(result.summary))
     return 0
 
