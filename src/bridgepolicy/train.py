@@ -332,6 +332,32 @@ def evaluations_left(step: int, total: int, eval_every: int, final: bool) -> int
     return max(periodic, 0) + int(final)
 
 
+class _Pace:
+    """``finish_by``'s clock: times the steps from ``start_step + PACE_FROM``, evaluations left out, and says after
+    a step whether the run would end after ``finish_by`` (at the first look, ``PACE_STEPS`` steps later, and after
+    each periodic evaluation)."""
+
+    def __init__(self, finish_by: float, start_step: int, total: int, eval_every: int, final_eval: bool):
+        self.finish_by, self.start_step, self.total = finish_by, start_step, total
+        self.eval_every, self.final_eval = eval_every, final_eval
+        self.t0 = self.evals_at_t0 = None
+
+    def overrun(self, step: int, eval_seconds: float, evals: int, evaluated: bool) -> WouldOverrun | None:
+        """After ``step``: ``eval_seconds`` the periodic evaluations of this run took so far (``evals`` of them),
+        ``evaluated`` whether one ran at this step."""
+        run = step - self.start_step
+        if run == PACE_FROM:
+            self.t0, self.evals_at_t0 = time.perf_counter(), eval_seconds
+        if self.t0 is None or step >= self.total or not (run == PACE_FROM + PACE_STEPS or evaluated):
+            return None
+        pace = (time.perf_counter() - self.t0 - (eval_seconds - self.evals_at_t0)) / (run - PACE_FROM)
+        needs = seconds_to_finish(step, self.total, pace,
+                                  evaluations_left(step, self.total, self.eval_every, self.final_eval),
+                                  eval_seconds / evals if evals else None)
+        left = self.finish_by - time.time()
+        return WouldOverrun(step, self.total, needs, left) if needs > left else None
+
+
 def train(config: TrainConfig, resume: bool = False, data: Demonstrations | WindowSource | None = None,
           overwrite: bool = False, finish_by: float | None = None) -> TrainResult:
     """Train ``config.head`` on ``config.dataset`` (or on ``data`` in memory: a ``Demonstrations`` or any
@@ -414,8 +440,8 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
     bar = tqdm(total=total, initial=step, desc=f"train {config.head}", disable=not (config.progress and rank == 0))
     t0 = time.perf_counter()
     eval_seconds = 0.0  # periodic evaluations, kept out of the training time
-    pace_t0 = pace_evals = None  # finish_by's clock: from step start_step + PACE_FROM, evaluations left out
     evals_this_run = 0
+    pace = None if finish_by is None else _Pace(finish_by, start_step, total, eval_every, config.eval.final)
     epoch_order = None
 
     def save() -> None:
@@ -464,20 +490,12 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
         saved = step % config.checkpoint_every == 0 or step == total
         if saved:
             save()
-        if finish_by is not None and step < total:
-            if step - start_step == PACE_FROM:
-                pace_t0, pace_evals = time.perf_counter(), eval_seconds
-            elif pace_t0 is not None and (step - start_step == PACE_FROM + PACE_STEPS or periodic):
-                pace = (time.perf_counter() - pace_t0 - (eval_seconds - pace_evals)) / (step - start_step - PACE_FROM)
-                evals_left = evaluations_left(step, total, eval_every, config.eval.final)
-                needs = seconds_to_finish(step, total, pace, evals_left,
-                                          eval_seconds / evals_this_run if evals_this_run else None)
-                if needs > (left := finish_by - time.time()):
-                    if not saved:
-                        save()
-                    bar.close()
-                    writer.close()
-                    raise WouldOverrun(step, total, needs, left)
+        if pace is not None and (late := pace.overrun(step, eval_seconds, evals_this_run, bool(periodic))):
+            if not saved:
+                save()
+            bar.close()
+            writer.close()
+            raise late
     bar.close()
     seconds = time.perf_counter() - t0 - eval_seconds
     final_policy = _ema_policy(policy, ema, config).eval()
