@@ -88,6 +88,21 @@ def test_a_cells_expected_time_is_its_methods_on_this_cpu_then_this_kind_then_an
     assert expected_cell_seconds([], "DP", slow) is None
 
 
+def test_a_cells_expected_time_is_that_of_cells_with_its_cloud_size_where_some_are_done():
+    machine = {"cpu": "X", "cpu_capability": "AVX512"}
+
+    def rec(method, seconds, n_points):
+        return {"method": method, "cell_seconds": seconds, "steps_this_run": 10, "config": {"steps": 10},
+                "machine": machine, "dataset": {"n_points": n_points}}
+
+    records = [rec("DP3", 1800, 512), rec("DP3", 1700, 512), rec("DP3", 1000, 256), rec("BridgePolicy", 1100, 256)]
+    assert expected_cell_seconds(records, "DP3", machine) == 1700  # every DP3 cell
+    assert expected_cell_seconds(records, "DP3", machine, 256) == 1000
+    assert expected_cell_seconds(records, "DP3", machine, 512) == 1750
+    assert expected_cell_seconds(records, "BridgePolicy", machine, 512) == 1100  # none of that size: the method's
+    assert expected_cell_seconds(records, "VITA", machine, 512) == 1750  # every method's of that size
+
+
 def test_this_cpu_names_the_model_and_its_family_numbers():
     machine = this_cpu()
     assert machine["cpu"] and isinstance(machine["bf16_units"], bool)

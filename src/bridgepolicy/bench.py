@@ -644,7 +644,7 @@ def _run_cells(suite: Suite, numbered: list[tuple[int, Cell]], total: int, resul
     for i, (k, cell) in enumerate(numbered):
         if deadline is not None:
             left = deadline - time.time()
-            need = expected_cell_seconds(finished, cell.method, machine) or 0.0
+            need = expected_cell_seconds(finished, cell.method, machine, cell_data(suite, cell)[1]) or 0.0
             if need >= left:
                 n = len(numbered) - i
                 what = f"stopping with {n} cell{'s' * (n != 1)} to do" if at_once == 1 else f"skipping cell {k}/{total}"
@@ -731,20 +731,23 @@ class CellCosts:
         )
 
 
-def expected_cell_seconds(records: list[dict[str, Any]], method: str, machine: dict[str, Any]) -> float | None:
+def expected_cell_seconds(records: list[dict[str, Any]], method: str, machine: dict[str, Any],
+                          n_points: int | None = None) -> float | None:
     """What a cell of ``method`` should take on ``machine`` (a ``this_cpu()``), from the finished cells that ran
     in one go: the median of that method's on the same CPU (its ``cpu_id`` too, where both files name one: two
     machines can share a model name and differ in speed), else on this kind of CPU (``cpu_label``), else on any;
-    then likewise of every method's; None before any. A suite's methods can differ several times over in cost
-    (DP's image encoder), and so can two machines."""
+    then likewise of every method's; None before any. Within each, the cells of clouds of ``n_points`` come
+    first where some are done (a 512-point cell costs nearly twice a 256-point one). A suite's methods can
+    differ several times over in cost (DP's image encoder), and so can two machines."""
     whole = [r for r in records if ran_in_one_go(r)]
     label, cpu_id = cpu_label(machine), machine.get("cpu_id")
     same_kind = [r for r in whole if cpu_label(r.get("machine", {})) == label]
     same_cpu = [r for r in same_kind if cpu_id and r["machine"].get("cpu_id") == cpu_id]
     pools = [same_cpu, same_kind, whole]
     for pool in [[r for r in p if r["method"] == method] for p in pools] + pools:
-        if pool:
-            return statistics.median(r["cell_seconds"] for r in pool)
+        sized = [r for r in pool if n_points is not None and r.get("dataset", {}).get("n_points") == n_points]
+        if sized or pool:
+            return statistics.median(r["cell_seconds"] for r in sized or pool)
     return None
 
 

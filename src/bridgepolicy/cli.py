@@ -318,7 +318,8 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _bench_list(suite, rows: list[dict]) -> int:
-    from bridgepolicy.bench import CellCosts, bf16_emulation_warning, cell_config, expected_cell_seconds, this_cpu
+    from bridgepolicy.bench import (CellCosts, bf16_emulation_warning, cell_config, cell_data, expected_cell_seconds,
+                                    this_cpu)
 
     for r in rows:
         detail = ""
@@ -335,7 +336,7 @@ def _bench_list(suite, rows: list[dict]) -> int:
     evals_left = sum(r["state"] != "done" and r["eval_only"] for r in rows)
     eta = ""
     machine = this_cpu()
-    seconds = [expected_cell_seconds(done, c.method, machine) for c in to_do]
+    seconds = [expected_cell_seconds(done, c.method, machine, cell_data(suite, c)[1]) for c in to_do]
     if to_do and None not in seconds:
         # as many at once as the cells done ran; a method with no cell done yet is counted at the median of all
         unseen = sorted({c.method for c in to_do} - {r["method"] for r in done})
