@@ -171,12 +171,14 @@ def resolve_device(name: str) -> torch.device:
 
 
 # -- distributed --------------------------------------------------------------------------------------
-def _dist_setup() -> tuple[int, int]:
-    if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1 and not dist.is_initialized():
+def _dist_setup() -> tuple[int, int, bool]:
+    """(rank, world size, whether this call made the process group: then its caller destroys it when done)."""
+    made = "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1 and not dist.is_initialized()
+    if made:
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     if dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
+        return dist.get_rank(), dist.get_world_size(), made
+    return 0, 1, False
 
 
 def batch_indices(n: int, batch_size: int, seed: int, epoch: int, rank: int = 0, world: int = 1) -> np.ndarray:
@@ -378,7 +380,7 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
         if int(os.environ.get("RANK", 0)) == 0:
             _clear_run(out)
 
-    rank, world = _dist_setup()
+    rank, world, made_group = _dist_setup()
     if finish_by is not None and world > 1:
         raise ValueError(f"finish_by is for a single process, got {world} (each would judge its own pace)")
     if config.batch_size % world:
@@ -510,6 +512,9 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
         summary = _summary(config, step, step - start_step, seconds, history, evaluations, final_eval, world)
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
     writer.close()
+    if made_group:
+        # a group left to the interpreter's exit can abort the process (gloo's threads still hold tensors then)
+        dist.destroy_process_group()
     return TrainResult(out, final_policy, step, seconds, history, evaluations, final_eval, summary)
 
 
