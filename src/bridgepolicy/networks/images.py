@@ -124,14 +124,15 @@ class ImageObservationEncoder(nn.Module):
     def __init__(self, state_dim: int, n_obs_steps: int, config: ImageEncoderConfig | None = None):
         super().__init__()
         self.config = cfg = config or ImageEncoderConfig()
-        self.resnet = ResNet(cfg.widths, cfg.blocks)
+        # channels-last weights and inputs: a CPU's training step about a tenth faster (benchmarks/image_layout.py)
+        self.resnet = ResNet(cfg.widths, cfg.blocks).to(memory_format=torch.channels_last)
         self.state_mlp = mlp([state_dim, *cfg.state_hidden, cfg.state_out])
         self.out_dim = n_obs_steps * (self.resnet.out_dim + cfg.state_out)
 
     def forward(self, image: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         B, To = state.shape[:2]
         x = image.flatten(0, 1).permute(0, 3, 1, 2).float() * (2 / 255) - 1  # (B * To, 3, H, W) in [-1, 1]
-        x = crop(x, self.config.crop_size, random=self.training)
+        x = crop(x, self.config.crop_size, random=self.training).contiguous(memory_format=torch.channels_last)
         features = self.resnet(x)
         st = self.state_mlp(state.flatten(0, 1))
         return torch.cat([features, st], dim=-1).reshape(B, -1)
