@@ -206,13 +206,14 @@ def _plot_lines(axis: Axis, table, png: Path, values: list[float | None]) -> Non
                         ax.axhline(np.mean(v), color=f"C{j}", lw=1.0, ls="--", alpha=0.7,
                                    label=f"{task}: {col}")
         ax.set_xscale("log" if min(xs_all) > 0 else "symlog", **({} if min(xs_all) > 0 else {"linthresh": 0.5}))
+        ax.minorticks_off()  # a log axis would label its minor ticks between the columns ("6 x 10^0")
         ax.set_xticks(xs_all)
         ax.set_xticklabels([c for _, c in numeric])
         ax.axvline(values[columns.index(axis.default)], color="grey", lw=0.8, ls=":")
         ax.set_xlabel(axis.title.split(" (")[0])
         ax.set_ylabel("final success rate (mean over seeds)")
         ax.set_ylim(0, 1.05)
-        ax.legend(fontsize=7, ncol=2, frameon=False)
+        ax.legend(fontsize=7, ncol=2, frameon=False, handlelength=3.5)  # long enough to show a row's dashes
         ax.set_title(f"ablate-{axis.name}: the default dotted", fontsize=10)
 
 
