@@ -737,7 +737,7 @@ def expected_cell_seconds(records: list[dict[str, Any]], method: str, machine: d
     in one go: the median of that method's on the same CPU (its ``cpu_id`` too, where both files name one: two
     machines can share a model name and differ in speed), else on this kind of CPU (``cpu_label``), else on any;
     then likewise of every method's; None before any. Within each, the cells of clouds of ``n_points`` come
-    first where some are done (a 512-point cell costs nearly twice a 256-point one). A suite's methods can
+    first where some are done (a 512-point cell costs 1.6 to 1.7 times a 256-point one). A suite's methods can
     differ several times over in cost (DP's image encoder), and so can two machines."""
     whole = [r for r in records if ran_in_one_go(r)]
     label, cpu_id = cpu_label(machine), machine.get("cpu_id")
