@@ -746,7 +746,7 @@ def expected_cell_seconds(records: list[dict[str, Any]], method: str, machine: d
     pools = [same_cpu, same_kind, whole]
     for pool in [[r for r in p if r["method"] == method] for p in pools] + pools:
         sized = [r for r in pool if n_points is not None and r.get("dataset", {}).get("n_points") == n_points]
-        if sized or pool:
+        if pool:  # sized is a part of it
             return statistics.median(r["cell_seconds"] for r in sized or pool)
     return None
 
