@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import gc
 import json
 import math
 import os
@@ -512,8 +513,14 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
         summary = _summary(config, step, step - start_step, seconds, history, evaluations, final_eval, world)
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
     writer.close()
+    if world > 1:
+        # Every rank is done with the group before any takes it down, and DDP's reducer, which holds the
+        # group, goes while the group is whole: a reducer freed after destroy_process_group hangs in gloo's
+        # destructor, and a group left to the interpreter's exit can abort the process.
+        dist.barrier()
+        del model
+        gc.collect()
     if made_group:
-        # a group left to the interpreter's exit can abort the process (gloo's threads still hold tensors then)
         dist.destroy_process_group()
     return TrainResult(out, final_policy, step, seconds, history, evaluations, final_eval, summary)
 
