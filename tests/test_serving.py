@@ -271,7 +271,12 @@ def test_a_second_ctrl_c_stops_a_server_stuck_in_an_inference_and_its_client_is_
     def interrupt():
         entered.wait(30)
         os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(0.5)
+        # the second signal only once the first one's handler has run: two SIGINTs that reach a busy main
+        # thread before it runs Python again are one signal to it
+        deadline = time.perf_counter() + 10
+        while not srv.stopping and time.perf_counter() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)
         after_first.append((srv.stopping, srv.running))
         os.kill(os.getpid(), signal.SIGINT)
 
