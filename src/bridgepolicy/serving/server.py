@@ -275,7 +275,9 @@ class stop_on_signals:
     """While active (on the main thread), Ctrl-C and SIGTERM stop the server between two inferences: a
     KeyboardInterrupt raised at an arbitrary point could leave the job queue's lock held and hang the
     shutdown that follows. A second signal, while an inference still runs, raises KeyboardInterrupt there:
-    the way out of a stuck inference. The previous handlers come back on exit."""
+    the way out of a stuck inference (Python runs the handler on the main thread between bytecodes: two
+    signals that arrive before it runs Python again, as inside one long native call, count as one). The
+    previous handlers come back on exit."""
 
     def __init__(self, server: PolicyServer):
         self.server = server
