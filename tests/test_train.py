@@ -351,6 +351,18 @@ def test_two_processes_with_ddp_match_one_process_with_the_same_global_batch(dem
     assert s["processes"] == 2 and s["steps"] == 4
 
 
+def test_arguments_that_do_not_fit_the_process_count_are_refused_before_a_process_group_is_made(
+        demos, tmp_path, monkeypatch):
+    import torch.distributed as dist
+
+    monkeypatch.setenv("WORLD_SIZE", "2")  # torchrun's, with no rendezvous behind it: a group would fail or wait
+    with pytest.raises(ValueError, match="batch_size 15 must be divisible by the number of processes 2"):
+        train(dataclasses.replace(tiny(demos, tmp_path / "a"), batch_size=15))
+    with pytest.raises(ValueError, match="finish_by is for a single process, got 2"):
+        train(tiny(demos, tmp_path / "b"), finish_by=1e12)
+    assert not dist.is_initialized()
+
+
 @pytest.mark.slow
 def test_the_run_job_writes_a_report_with_curve_success_and_rollouts(tmp_path, capsys):
     from bridgepolicy.cli import main

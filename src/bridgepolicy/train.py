@@ -172,6 +172,14 @@ def resolve_device(name: str) -> torch.device:
 
 
 # -- distributed --------------------------------------------------------------------------------------
+def _world_size() -> int:
+    """The number of processes this run trains with, known before a process group is made: the group's, or
+    torchrun's WORLD_SIZE."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_world_size()
+    return int(os.environ.get("WORLD_SIZE", 1))
+
+
 def _dist_setup() -> tuple[int, int, bool]:
     """(rank, world size, whether this call made the process group: then its caller destroys it when done)."""
     made = "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1 and not dist.is_initialized()
@@ -381,11 +389,12 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
         if int(os.environ.get("RANK", 0)) == 0:
             _clear_run(out)
 
-    rank, world, made_group = _dist_setup()
+    world = _world_size()  # the arguments are checked before a process group is made for them
     if finish_by is not None and world > 1:
         raise ValueError(f"finish_by is for a single process, got {world} (each would judge its own pace)")
     if config.batch_size % world:
         raise ValueError(f"batch_size {config.batch_size} must be divisible by the number of processes {world}")
+    rank, world, made_group = _dist_setup()
     if config.threads:
         torch.set_num_threads(config.threads)
     device = resolve_device(config.device)
