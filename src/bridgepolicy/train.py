@@ -182,7 +182,7 @@ def _world_size() -> int:
 
 def _dist_setup() -> tuple[int, int, bool]:
     """(rank, world size, whether this call made the process group: then its caller destroys it when done)."""
-    made = "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1 and not dist.is_initialized()
+    made = not dist.is_initialized() and _world_size() > 1
     if made:
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     if dist.is_initialized():
