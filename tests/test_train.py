@@ -351,15 +351,22 @@ def test_two_processes_with_ddp_match_one_process_with_the_same_global_batch(dem
     assert s["processes"] == 2 and s["steps"] == 4
 
 
-def test_arguments_that_do_not_fit_the_process_count_are_refused_before_a_process_group_is_made(
-        demos, tmp_path, monkeypatch):
+def test_inputs_that_cannot_train_are_refused_before_a_process_group_is_made(demos, tmp_path, monkeypatch):
     import torch.distributed as dist
 
-    monkeypatch.setenv("WORLD_SIZE", "2")  # torchrun's, with no rendezvous behind it: a group would fail or wait
+    train(tiny(demos, tmp_path / "run", steps=2, eval={"final": False}))  # a run folder, made by one process
+    # torchrun's world size with no rendezvous behind it: making a group would fail with another error
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    for name in ("MASTER_ADDR", "MASTER_PORT", "RANK"):
+        monkeypatch.delenv(name, raising=False)
     with pytest.raises(ValueError, match="batch_size 15 must be divisible by the number of processes 2"):
         train(dataclasses.replace(tiny(demos, tmp_path / "a"), batch_size=15))
     with pytest.raises(ValueError, match="finish_by is for a single process, got 2"):
         train(tiny(demos, tmp_path / "b"), finish_by=1e12)
+    with pytest.raises(ValueError, match="fewer than batch_size 4096"):
+        train(dataclasses.replace(tiny(demos, tmp_path / "c"), batch_size=4096))
+    with pytest.raises(ValueError, match=r"another config \(steps: 2 -> 4\)"):
+        train(tiny(demos, tmp_path / "run", steps=4, eval={"final": False}), resume=True)
     assert not dist.is_initialized()
 
 

@@ -180,6 +180,13 @@ def _world_size() -> int:
     return int(os.environ.get("WORLD_SIZE", 1))
 
 
+def _rank() -> int:
+    """This process's rank, known before a process group is made: the group's, or torchrun's RANK."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank()
+    return int(os.environ.get("RANK", 0))
+
+
 def _dist_setup() -> tuple[int, int, bool]:
     """(rank, world size, whether this call made the process group: then its caller destroys it when done)."""
     made = not dist.is_initialized() and _world_size() > 1
@@ -386,15 +393,18 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
         if not overwrite:
             raise FileExistsError(f"{out} holds another run ({held}); continue it with resume=True (--resume) or "
                                   "replace it with overwrite=True (--overwrite)")
-        if int(os.environ.get("RANK", 0)) == 0:
+        if _rank() == 0:
             _clear_run(out)
 
-    world = _world_size()  # the arguments are checked before a process group is made for them
+    # Whatever can refuse the run from its inputs (the arguments, the data, a run folder of another config)
+    # does so before a process group is made: a group left to the interpreter's exit can abort the process.
+    world, rank = _world_size(), _rank()
     if finish_by is not None and world > 1:
         raise ValueError(f"finish_by is for a single process, got {world} (each would judge its own pace)")
     if config.batch_size % world:
         raise ValueError(f"batch_size {config.batch_size} must be divisible by the number of processes {world}")
-    rank, world, made_group = _dist_setup()
+    if resume and latest_checkpoint(out) is not None:
+        _check_same_run(out, config)
     if config.threads:
         torch.set_num_threads(config.threads)
     device = resolve_device(config.device)
@@ -415,9 +425,11 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
     policy = build_policy(config, data_shapes(demos))
     dataset, val_dataset = _windows(config, demos, policy)
     policy.fit_normalizer(dataset.normalizer_stats())
-    policy.to(device)
     if len(dataset) < config.batch_size:
         raise ValueError(f"the dataset has {len(dataset)} training windows, fewer than batch_size {config.batch_size}")
+
+    rank, world, made_group = _dist_setup()
+    policy.to(device)
     steps_per_epoch = len(dataset) // config.batch_size
     total = config.epochs * steps_per_epoch if config.epochs else config.steps
     eval_every = config.eval.every_steps or config.eval.every_epochs * steps_per_epoch
@@ -438,7 +450,6 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
 
     step, history, evaluations = 0, [], []
     if resume and (ckpt := latest_checkpoint(out)) is not None:
-        _check_same_run(out, config)
         step, history, evaluations = _restore(ckpt, policy, opt, sched, ema)
     start_step = step
 
