@@ -201,8 +201,9 @@ def test_a_resume_survives_a_damaged_latest_pointer_and_its_logs_end_where_its_c
     assert logged == [1, 2, 3]  # step 3 was logged, but the last checkpoint is step 2's
     (tmp_path / "killed" / "checkpoints" / "latest").write_text("step_9999999\n")  # damaged
     with pytest.warns(UserWarning, match="names 'step_9999999': resuming from the newest complete checkpoint, "
-                                         "step_0000002"):
+                                         "step_0000002") as caught:
         resumed = train(tiny(demos, tmp_path / "killed", **cfg), resume=True)
+    assert sum("step_9999999" in str(w.message) for w in caught) == 1  # said once, not once per lookup
     assert [h["loss"] for h in resumed.history] == [h["loss"] for h in full.history]
     logged = [json.loads(line)["step"] for line in (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()]
     assert logged == [1, 2, 3, 4, 5, 6]  # no step twice

@@ -403,7 +403,8 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
         raise ValueError(f"finish_by is for a single process, got {world} (each would judge its own pace)")
     if config.batch_size % world:
         raise ValueError(f"batch_size {config.batch_size} must be divisible by the number of processes {world}")
-    if resume and latest_checkpoint(out) is not None:
+    ckpt = latest_checkpoint(out) if resume else None  # looked up once: a damaged pointer warns once
+    if ckpt is not None:
         _check_same_run(out, config)
     if config.threads:
         torch.set_num_threads(config.threads)
@@ -449,7 +450,7 @@ def train(config: TrainConfig, resume: bool = False, data: Demonstrations | Wind
     ema = EMAModel(policy.parameters(), decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power)
 
     step, history, evaluations = 0, [], []
-    if resume and (ckpt := latest_checkpoint(out)) is not None:
+    if ckpt is not None:
         step, history, evaluations = _restore(ckpt, policy, opt, sched, ema)
     start_step = step
 
