@@ -276,6 +276,22 @@ def test_a_smoke_ablation_runs_evaluates_saved_policies_and_reports_the_files_nu
     assert again[1]["source_policy_final_success_rate"] == json.loads(before)["final_success_rate"]
     assert again[1]["final_success_rate"] == nfe1["final_success_rate"]
 
+    # a deadline that holds an evaluation but not a cell that trains (an hour each, say): the evaluation is priced
+    # by the evaluation done (DP3's), so it runs
+    for path in results.glob("*.json"):
+        if not (rec := json.loads(path.read_text())).get("evaluates"):
+            path.write_text(json.dumps({**rec, "cell_seconds": 3600.0}))
+    result_path(results, next(c for c in cells(suite) if c.label == "nfe1" and c.method == "BridgePolicy")).unlink()
+    capsys.readouterr()
+    _bench_list(suite, suite_status(suite, results, runs))
+    dp3_eval = json.loads(result_path(results, next(c for c in cells(suite) if c.eval_only and c.method == "DP3"))
+                          .read_text())["cell_seconds"]
+    assert capsys.readouterr().out.splitlines()[-1] == \
+        f"suite {suite.name}: 4 of 5 cells done, and 1 evaluation-only cell (about {dp3_eval:.0f} s more at their " \
+        "median time)"
+    late = run_suite(suite, results, data, runs, minutes=10, jobs=1)
+    assert [r["cell"] for r in late] == ["reach__BridgePolicy__seed0__nfe1"]
+
 
 def test_the_protocol_names_the_demonstrations_the_variants_share_and_not_those_a_variant_collects_itself():
     from bridgepolicy.ablation_report import shared_datasets

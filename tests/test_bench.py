@@ -103,6 +103,29 @@ def test_a_cells_expected_time_is_that_of_cells_with_its_cloud_size_where_some_a
     assert expected_cell_seconds(records, "VITA", machine, 512) == 1750  # every method's of that size
 
 
+def test_an_evaluation_only_cell_is_priced_by_the_evaluations_done_not_by_the_cells_that_trained():
+    here, other = {"cpu": "X", "cpu_capability": "AVX2", "cpu_id": "A 1/1/1"}, {"cpu": "Y"}
+
+    def trained(seconds, eval_seconds):
+        return {"method": "DP3", "cell_seconds": seconds, "steps_this_run": 10, "config": {"steps": 10},
+                "machine": here, "final_eval_seconds": eval_seconds}
+
+    def evaluated(seconds, machine=here):
+        return {"method": "DP3", "cell_seconds": seconds, "steps_this_run": 0, "config": {"steps": 10},
+                "machine": machine, "evaluates": "t__DP3__seed0"}
+
+    records = [trained(1200, 60), trained(1300, 80)]
+    assert expected_cell_seconds(records, "DP3", here) == 1250
+    # before any evaluation-only cell is done: the final evaluations of the cells that trained
+    assert expected_cell_seconds(records, "DP3", here, eval_only=True) == 70
+    records += [evaluated(150), evaluated(250), evaluated(30, other)]
+    assert expected_cell_seconds(records, "DP3", here, eval_only=True) == 200  # this CPU's evaluations
+    assert expected_cell_seconds(records, "DP3", other, eval_only=True) == 30
+    assert expected_cell_seconds(records, "BridgePolicy", here, eval_only=True) == 200  # every method's, this CPU's
+    assert expected_cell_seconds(records, "DP3", here) == 1250  # an evaluation never prices a cell that trains
+    assert expected_cell_seconds([], "DP3", here, eval_only=True) is None
+
+
 def test_this_cpu_names_the_model_and_its_family_numbers():
     machine = this_cpu()
     assert machine["cpu"] and isinstance(machine["bf16_units"], bool)

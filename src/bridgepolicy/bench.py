@@ -644,7 +644,8 @@ def _run_cells(suite: Suite, numbered: list[tuple[int, Cell]], total: int, resul
     for i, (k, cell) in enumerate(numbered):
         if deadline is not None:
             left = deadline - time.time()
-            need = expected_cell_seconds(finished, cell.method, machine, cell_data(suite, cell)[1]) or 0.0
+            need = expected_cell_seconds(finished, cell.method, machine, cell_data(suite, cell)[1],
+                                         cell.eval_only) or 0.0
             if need >= left:
                 n = len(numbered) - i
                 what = f"stopping with {n} cell{'s' * (n != 1)} to do" if at_once == 1 else f"skipping cell {k}/{total}"
@@ -732,18 +733,33 @@ class CellCosts:
 
 
 def expected_cell_seconds(records: list[dict[str, Any]], method: str, machine: dict[str, Any],
-                          n_points: int | None = None) -> float | None:
+                          n_points: int | None = None, eval_only: bool = False) -> float | None:
     """What a cell of ``method`` should take on ``machine`` (a ``this_cpu()``), from the finished cells that ran
     in one go: the median of that method's on the same CPU (its ``cpu_id`` too, where both files name one: two
     machines can share a model name and differ in speed), else on this kind of CPU (``cpu_label``), else on any;
     then likewise of every method's; None before any. Within each, the cells of clouds of ``n_points`` come
     first where some are done (a 512-point cell costs 1.6 to 1.7 times a 256-point one). A suite's methods can
-    differ several times over in cost (DP's image encoder), and so can two machines."""
-    whole = [r for r in records if ran_in_one_go(r)]
+    differ several times over in cost (DP's image encoder), and so can two machines.
+
+    An evaluation-only cell (``eval_only``) costs one evaluation, minutes where a training cell costs tens of
+    them: it is priced likewise from the finished evaluation-only cells, else from the final evaluations of the
+    cells that trained (its source is trained before it, and priced as a training cell)."""
+    if eval_only:
+        evals = [r for r in records if r.get("evaluates")]
+        trained = [{**r, "cell_seconds": r["final_eval_seconds"]} for r in records
+                   if ran_in_one_go(r) and r.get("final_eval_seconds")]
+        found = _nearest_median(evals, method, machine, n_points)
+        return found if found is not None else _nearest_median(trained, method, machine, n_points)
+    return _nearest_median([r for r in records if ran_in_one_go(r)], method, machine, n_points)
+
+
+def _nearest_median(records: list[dict[str, Any]], method: str, machine: dict[str, Any],
+                    n_points: int | None) -> float | None:
+    """The median ``cell_seconds`` of the records nearest to the cell: ``expected_cell_seconds``'s order."""
     label, cpu_id = cpu_label(machine), machine.get("cpu_id")
-    same_kind = [r for r in whole if cpu_label(r.get("machine", {})) == label]
+    same_kind = [r for r in records if cpu_label(r.get("machine", {})) == label]
     same_cpu = [r for r in same_kind if cpu_id and r["machine"].get("cpu_id") == cpu_id]
-    pools = [same_cpu, same_kind, whole]
+    pools = [same_cpu, same_kind, records]
     for pool in [[r for r in p if r["method"] == method] for p in pools] + pools:
         sized = [r for r in pool if n_points is not None and r.get("dataset", {}).get("n_points") == n_points]
         if pool:  # sized is a part of it

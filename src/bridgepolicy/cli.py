@@ -345,7 +345,12 @@ def _bench_list(suite, rows: list[dict]) -> int:
                f"{hours:.1f} h to go for the {left} cells to train"
                + (f" ({', '.join(unseen)}: none done yet, counted at the median of all)" if unseen else ""))
     if evals_left:
-        eta += f", and {evals_left} evaluation-only cells"
+        evals = [expected_cell_seconds(done, r["spec"].method, machine, cell_data(suite, r["spec"])[1], True)
+                 for r in rows if r["state"] != "done" and r["eval_only"]]
+        total = sum(evals) if None not in evals else None
+        priced = "" if total is None else \
+            f" (about {f'{total / 60:.0f} min' if total >= 90 else f'{total:.0f} s'} more at their median time)"
+        eta += f", and {evals_left} evaluation-only cell{'s' * (evals_left != 1)}{priced}"
     print(f"suite {suite.name}: {len(done)} of {len(rows)} cells done{eta}")
     to_train = [cell_config(suite, r["spec"]) for r in rows if r["state"] != "done" and not r["eval_only"]]
     if warning := bf16_emulation_warning(suite, to_train):
