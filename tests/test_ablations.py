@@ -354,3 +354,37 @@ def test_an_axis_table_sets_a_variant_against_the_default_on_the_seeds_both_have
     assert next(line for line in text if line.startswith("| off | ")).startswith("| off | +0.10 [")
     # the mean row, too, sets the variant beside the default on seed 2 alone, not beside the mean of three
     assert "| mean of the 1 tasks | 0.50 | 0.60 |" in text
+
+
+def test_a_sampling_step_is_set_against_the_policy_it_evaluated_when_its_source_was_trained_again(tmp_path):
+    from bridgepolicy.ablation_report import as_evaluated, axis_section
+    from bridgepolicy.bench import Cell
+
+    axis = Axis("steps", "steps", "?", ("a",), (0, 1),
+                tuple(Variant(str(n), "" if n == 10 else f"nfe{n}", sweep=() if n == 10 else (("policy.nfe", n),))
+                      for n in (1, 10)), default="10", eval_only=True)
+    records = {}
+    for seed, (file_rate, read_rate, nfe1_rate) in enumerate([(0.30, 0.20, 0.10), (0.40, 0.40, 0.60)]):
+        source = Cell("a", "BridgePolicy", seed, (), "")
+        nfe1 = Cell("a", "BridgePolicy", seed, (("policy.nfe", 1),), "nfe1", eval_only=True)
+        records[source.id] = _record(source, file_rate)
+        records[nfe1.id] = {**_record(nfe1, nfe1_rate), "evaluates": source.id,
+                            "source_policy_final_success_rate": read_rate}  # seed 0's policy was trained again
+    text = axis_section(axis, records, tmp_path)
+    # the default column holds the policies evaluated (0.20 and 0.40), not seed 0's file (0.30)
+    assert "| a | 0.35±0.25 (n=2) | 0.30±0.10 (n=2) |" in text
+    assert any("(1 of the 2 policies evaluated) the one trained again stands in: a BridgePolicy seed 0 0.20 (its file 0.30)." in line for line in text)
+    # pooled over the seeds: (0.10 + 0.60) - (0.20 + 0.40), not - (0.30 + 0.40), which is 0
+    assert next(line for line in text if line.startswith("| 1 | ")).startswith("| 1 | +0.05 [")
+    assert as_evaluated(get_axis("heads"), records) == (records, [])  # an axis that trains has nothing to stand in
+
+    # two evaluations of one source that read different policies cannot share a default
+    nfe2 = Cell("a", "BridgePolicy", 0, (("policy.nfe", 2),), "nfe2", eval_only=True)
+    axis2 = Axis("steps", "steps", "?", ("a",), (0, 1), (*axis.variants, Variant("2", "nfe2", sweep=nfe2.sweep)),
+                 default="10", eval_only=True)
+    records[nfe2.id] = {**_record(nfe2, 0.3), "evaluates": "a__BridgePolicy__seed0",
+                        "source_policy_final_success_rate": 0.30}
+    with pytest.raises(ValueError, match=r"the evaluations of a__BridgePolicy__seed0 read policies of different final "
+                                         r"success \(a__BridgePolicy__seed0__nfe1 read one of 0.20; "
+                                         r"a__BridgePolicy__seed0__nfe2 read one of 0.30\)"):
+        as_evaluated(axis2, records)

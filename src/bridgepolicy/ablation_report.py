@@ -54,6 +54,41 @@ def axis_records(axis: Axis, records: dict[str, dict[str, Any]]) -> dict[tuple[s
     return out
 
 
+def as_evaluated(axis: Axis, records: dict[str, dict[str, Any]]) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """For an evaluation-only axis, the records with each default cell standing for the policy its evaluations
+    read, and what differs from the files, in words. A new machine has lost the policies of the runs before it, so
+    an evaluation trains its source again first (its result file stays); trained again on another CPU, the policy
+    can come out otherwise. Each evaluation's record keeps the final success at the default of the policy it
+    evaluated (``source_policy_final_success_rate``): where that is not its source file's, a copy of the file with
+    that success stands in, so that every setting is set against the policy it evaluated."""
+    if not axis.eval_only:
+        return records, []
+    read: dict[str, dict[float, list[str]]] = defaultdict(lambda: defaultdict(list))
+    for cell in axis.cells():
+        if cell.eval_only and (rec := records.get(cell.id)) is not None:
+            read[rec["evaluates"]][rec["source_policy_final_success_rate"]].append(cell.id)
+    out, differ = dict(records), []
+    for source, rates in read.items():
+        if len(rates) > 1:
+            seen = "; ".join(f"{', '.join(ids)} read one of {rate:.2f}" for rate, ids in rates.items())
+            raise ValueError(f"the evaluations of {source} read policies of different final success ({seen}): "
+                             "it was trained again between them; remove the result files of those that did not "
+                             "read the policy now in its run folder, and run them again")
+        (rate,) = rates
+        file = records.get(source)
+        if file is not None and file["final_success_rate"] != rate:
+            out[source] = {**file, "final_success_rate": rate}
+            differ.append(f"{file['task']} {file['method']} seed {file['seed']} {rate:.2f} (its file "
+                          f"{file['final_success_rate']:.2f})")
+    if not differ:
+        return out, []
+    return out, [f"Column {axis.default} is the final success of the policy that the row's evaluations read: its "
+                 "result file's, except for the policies that a new machine had lost and trained again and that came "
+                 f"out otherwise; for those ({len(differ)} of the {len(read)} policies evaluated) the one trained "
+                 f"again stands in: {'; '.join(differ)}. The differences below set each setting against the policy "
+                 "it evaluated.", ""]
+
+
 def _rates(recs: list[dict]) -> list[float]:
     return [r["final_success_rate"] for r in recs if r.get("final_success_rate") is not None]
 
@@ -100,6 +135,7 @@ def _mean_row(axis: Axis, table, row: str, columns: list[str]) -> list[str]:
 
 
 def axis_section(axis: Axis, records: dict[str, dict[str, Any]], img_dir: Path) -> list[str]:
+    records, stand_ins = as_evaluated(axis, records)
     table = axis_records(axis, records)
     columns, rows = _columns(axis), axis.rows
     n_cells = len(axis.cells())
@@ -124,7 +160,7 @@ def axis_section(axis: Axis, records: dict[str, dict[str, Any]], img_dir: Path) 
                   table_row(["paper task", *columns]), "|---" * (1 + len(columns)) + "|"]
         for task, values in paper["tasks"].items():
             lines.append(table_row([task, *(f"{values[c]:.2f}" if c in values else "-" for c in columns)]))
-    lines += ["", TEXT["differences"].format(default=axis.default), "",
+    lines += ["", *stand_ins, TEXT["differences"].format(default=axis.default), "",
               table_row([*first[1:], "variant", *axis.tasks, "over the tasks"]),
               "|---" * (len(first) + len(axis.tasks) + 1) + "|"]
     for row in rows:
@@ -343,12 +379,13 @@ def against_defaults(axes: list[Axis], records: dict[str, dict[str, Any]]) -> li
     with DP3 are ``against_dp3``'s)."""
     out = []
     for axis in axes:
+        evaluated, _ = as_evaluated(axis, records)
         default = {v.row: v for v in axis.variants if v.column == axis.default}
         for v in axis.variants:
             if v.column != axis.default and not (v.method == "DP3" and not v.row):
                 name = f"{v.row} {v.column}" if v.row else v.column
-                out.append(_contrast(axis, name, _variant_records(axis, v, records),
-                                     _variant_records(axis, default[v.row], records)))
+                out.append(_contrast(axis, name, _variant_records(axis, v, evaluated),
+                                     _variant_records(axis, default[v.row], evaluated)))
     return out
 
 
@@ -358,6 +395,7 @@ def against_dp3(axes: list[Axis], records: dict[str, dict[str, Any]]) -> list[Co
     that two axes share on the same tasks counts once."""
     out, seen = [], set()
     for axis in axes:
+        evaluated, _ = as_evaluated(axis, records)
         dp3_row = {v.column: v for v in axis.variants if v.method == "DP3" and v.row == "DP3"}
         for v in axis.variants:
             key = (axis.tasks, axis.seeds, v.sweep, v.label)
@@ -366,8 +404,8 @@ def against_dp3(axes: list[Axis], records: dict[str, dict[str, Any]]) -> list[Co
             seen.add(key)
             partner = dp3_row.get(v.column, Variant("DP3", method="DP3"))
             name = "default" if v.column == axis.default else v.column
-            out.append(_contrast(axis, name, _variant_records(axis, v, records),
-                                 _variant_records(axis, partner, records)))
+            out.append(_contrast(axis, name, _variant_records(axis, v, evaluated),
+                                 _variant_records(axis, partner, evaluated)))
     return out
 
 
