@@ -289,8 +289,16 @@ def test_a_smoke_ablation_runs_evaluates_saved_policies_and_reports_the_files_nu
     assert capsys.readouterr().out.splitlines()[-1] == \
         f"suite {suite.name}: 4 of 5 cells done, and 1 evaluation-only cell (about {dp3_eval:.0f} s more at their " \
         "median time)"
-    late = run_suite(suite, results, data, runs, minutes=10, jobs=1)
+    # in a process whose torch has other threads than the cell's (a worker that trained nothing before it)
+    threads, other = torch.get_num_threads(), json.loads(before)["config"]["threads"] + 1
+    torch.set_num_threads(other)
+    try:
+        late = run_suite(suite, results, data, runs, minutes=10, jobs=1)
+    finally:
+        torch.set_num_threads(threads)
     assert [r["cell"] for r in late] == ["reach__BridgePolicy__seed0__nfe1"]
+    # it evaluates on its config's threads, as its source trained, not on the process's
+    assert late[0]["machine"]["threads"] == late[0]["config"]["threads"] != other
 
 
 def test_the_protocol_names_the_demonstrations_the_variants_share_and_not_those_a_variant_collects_itself():

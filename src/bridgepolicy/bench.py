@@ -478,6 +478,8 @@ def run_eval_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, w
     the source's evaluation episodes, and write the cell's result file. A source whose policy is gone (a new
     machine) is trained again first; its result file, if any, is left as it is, and the record gives the final
     success of the policy it evaluated."""
+    import torch
+
     from bridgepolicy.configs import from_dict, to_dict
     from bridgepolicy.data.dataset import load_dataset
     from bridgepolicy.evaluate import env_config_for, evaluate
@@ -491,6 +493,8 @@ def run_eval_cell(suite: Suite, cell: Cell, results_dir: Path, data_dir: Path, w
     source_summary = json.loads((work_dir / source.id / "summary.json").read_text())
     data = cell_dataset(suite, source, data_dir)
     config = cell_config(suite, cell, data, work_dir / cell.id)
+    if config.threads:  # as its source trained: cells run at once share the cores on these threads
+        torch.set_num_threads(config.threads)
     policy = load_policy(trained_policy(work_dir, source))
     policy.config = from_dict(type(policy.config), {**to_dict(policy.config), **eval_values(cell)})
     ev = evaluate(policy, env_config_for(load_dataset(data).attrs, config.eval.env), episodes=config.eval.episodes,
