@@ -2,6 +2,9 @@
 
 import json
 import re
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -124,6 +127,46 @@ def test_an_evaluation_only_cell_is_priced_by_the_evaluations_done_not_by_the_ce
     assert expected_cell_seconds(records, "BridgePolicy", here, eval_only=True) == 200  # every method's, this CPU's
     assert expected_cell_seconds(records, "DP3", here) == 1250  # an evaluation never prices a cell that trains
     assert expected_cell_seconds([], "DP3", here, eval_only=True) is None
+
+
+WORKERS_SCRIPT = """
+import time
+from bridgepolicy.bench import worker_pool
+
+with worker_pool(2) as pool:
+    pool.apply(abs, (1,))  # a worker has started
+    pool.apply_async(time.sleep, (300,))
+    print("ready", flush=True)
+    time.sleep(300)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the kernel ends the workers on Linux (prctl)")
+def test_a_bench_killed_outright_takes_its_workers_with_it():
+    # a worker left running would go on training into the run folders that the rerun trains into too
+    proc = subprocess.Popen([sys.executable, "-c", WORKERS_SCRIPT], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(1.0)
+        workers = {int(c) for t in Path(f"/proc/{proc.pid}/task").iterdir()
+                   for c in (t / "children").read_text().split()}
+        assert len(workers) >= 2  # the two workers (and the pool's resource tracker)
+        proc.kill()  # SIGKILL: nothing in the bench process runs to end them
+        proc.wait()
+        deadline = time.monotonic() + 20
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert [w for w in workers if _alive(w)] == []
+    finally:
+        proc.kill()
 
 
 def test_this_cpu_names_the_model_and_its_family_numbers():

@@ -610,9 +610,8 @@ def run_suite(
     print(f"bench {suite.name}: {len(order)} cells, {jobs} at a time{busy}", flush=True)
     done, failures = [], []
     job = functools.partial(_one_cell, suite, len(order), results_dir, data_dir, work_dir, deadline, minutes, jobs)
-    # a fresh interpreter per worker (torch's thread pool is not fork-safe); each worker takes the next cell
-    # when it is free, so a slow cell does not hold the others up
-    with multiprocessing.get_context("spawn").Pool(jobs, maxtasksperchild=1) as pool:
+    # each worker takes the next cell when it is free, so a slow cell does not hold the others up
+    with worker_pool(jobs) as pool:
         for recs, error in pool.imap_unordered(job, groups, chunksize=1):
             done += recs
             failures += [error] if error else []
@@ -620,6 +619,30 @@ def run_suite(
         raise RuntimeError(f"bench {suite.name}: {len(failures)} cell(s) failed; the others are saved and a rerun "
                            "does the rest:\n" + "\n".join(failures))
     return done
+
+
+def worker_pool(jobs: int) -> "multiprocessing.pool.Pool":
+    """The pool that runs cells side by side: a fresh interpreter per cell (torch's thread pool is not fork-safe),
+    each ended with the bench process that started it (``_end_with_parent``)."""
+    return multiprocessing.get_context("spawn").Pool(jobs, maxtasksperchild=1, initializer=_end_with_parent,
+                                                     initargs=(os.getpid(),))
+
+
+def _end_with_parent(parent: int) -> None:
+    """A worker's start: have the kernel end it when the bench process dies, however that dies (``kill``, a
+    ``timeout``), so that no worker goes on training into the run folders that a rerun trains into too (its
+    checkpoints are written whole or not at all). Linux's ``prctl``; elsewhere a worker outlives a killed bench."""
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    PR_SET_PDEATHSIG = 1
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != parent:  # it died before the line above
+        os._exit(1)
 
 
 def _one_cell(suite: Suite, total: int, results_dir: Path, data_dir: Path, work_dir: Path, deadline: float | None,
