@@ -149,7 +149,7 @@ def _alive(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the kernel ends the workers on Linux (prctl)")
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the workers' states from /proc")
 def test_a_bench_killed_outright_takes_its_workers_with_it():
     # a worker left running would go on training into the run folders that the rerun trains into too
     proc = subprocess.Popen([sys.executable, "-c", WORKERS_SCRIPT], stdout=subprocess.PIPE, text=True)

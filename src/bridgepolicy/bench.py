@@ -623,26 +623,25 @@ def run_suite(
 
 def worker_pool(jobs: int) -> "multiprocessing.pool.Pool":
     """The pool that runs cells side by side: a fresh interpreter per cell (torch's thread pool is not fork-safe),
-    each ended with the bench process that started it (``_end_with_parent``)."""
+    each of which ends itself when the bench process that started it has died (``_end_with_parent``)."""
     return multiprocessing.get_context("spawn").Pool(jobs, maxtasksperchild=1, initializer=_end_with_parent,
                                                      initargs=(os.getpid(),))
 
 
 def _end_with_parent(parent: int) -> None:
-    """A worker's start: have the kernel end it when the bench process dies, however that dies (``kill``, a
-    ``timeout``), so that no worker goes on training into the run folders that a rerun trains into too (its
-    checkpoints are written whole or not at all). Linux's ``prctl``; elsewhere a worker outlives a killed bench."""
-    import signal
-    import sys
+    """A worker's start: a thread that ends the worker once the bench process that started it has died, however
+    that died (``kill``, a ``timeout``: the worker is then some other process's child), so that no worker goes on
+    training into the run folders that a rerun trains into too; its checkpoints are written whole or not at all.
+    (Linux's parent-death signal is tied to the thread that started a worker, and the pool starts workers from
+    threads of its own: with it, a pool's shutdown hung.)"""
+    import threading
 
-    if not sys.platform.startswith("linux"):
-        return
-    import ctypes
-
-    PR_SET_PDEATHSIG = 1
-    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    if os.getppid() != parent:  # it died before the line above
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
         os._exit(1)
+
+    threading.Thread(target=watch, name="end-with-parent", daemon=True).start()
 
 
 def _one_cell(suite: Suite, total: int, results_dir: Path, data_dir: Path, work_dir: Path, deadline: float | None,
