@@ -268,6 +268,9 @@ def test_a_smoke_ablation_runs_evaluates_saved_policies_and_reports_the_files_nu
     shutil.rmtree(runs / "reach__BridgePolicy__seed0")
     result_path(results, next(c for c in cells(suite) if c.label == "nfe1" and c.method == "BridgePolicy")).unlink()
     capsys.readouterr()
+    _bench_list(suite, suite_status(suite, results, runs))  # --list counts the source to train again
+    assert "h to go for the 1 cell to train (1 of them again, for the policies that evaluations read), and 1 " \
+           "evaluation-only cell (about " in capsys.readouterr().out.splitlines()[-1]
     again = run_suite(suite, results, data, runs)
     assert [r["cell"] for r in again] == ["reach__BridgePolicy__seed0", "reach__BridgePolicy__seed0__nfe1"]
     assert "trained again for its policy; its result file stays" in capsys.readouterr().out

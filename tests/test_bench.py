@@ -224,7 +224,7 @@ def test_a_suite_runs_skips_finished_cells_and_reports(tmp_path, capsys):
     assert listing[1].split() == ["started", "reach__DP3__seed0", "newest", "checkpoint", "at", "step", "4"]
     assert listing[2].startswith("suite smoke: 1 of 2 cells done; at the median time so far of each method's cells "
                                  "(this CPU's where it has some), about ")
-    assert listing[2].endswith("h to go for the 1 cells to train (DP3: none done yet, counted at the median of all)")
+    assert listing[2].endswith("h to go for the 1 cell to train (DP3: none done yet, counted at the median of all)")
     (tmp_path / "dp3.json").rename(root / "results" / "smoke" / "reach__DP3__seed0.json")
     out = tmp_path / "docs" / "results.md"
     assert main(["bench-report", "--suite", "smoke", "--root", str(root), "--out", str(out)]) == 0

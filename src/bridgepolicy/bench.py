@@ -713,6 +713,8 @@ def suite_status(
                        seconds=rec["cell_seconds"], record=rec)
         elif (ckpt := latest_checkpoint(work_dir / cell.id)) is not None:
             row.update(state="started", step=int(ckpt.name.removeprefix("step_")))
+        if cell.eval_only and row["state"] != "done":
+            row["source_gone"] = needs_training(cell, work_dir)  # its source trains (again) first
         rows.append(row)
     return rows
 

@@ -332,6 +332,10 @@ def _bench_list(suite, rows: list[dict]) -> int:
         print(f"{r['state']:8s} {r['cell']:45s} {detail}".rstrip())
     done = [r["record"] for r in rows if r["state"] == "done"]
     to_do = [r["spec"] for r in rows if r["state"] != "done" and not r["eval_only"]]
+    # the sources that evaluations left to do train again first: their policies are not on this machine
+    again = list(dict.fromkeys(r["spec"].source for r in rows if r.get("source_gone")))
+    again = [c for c in again if c not in to_do]
+    to_do += again
     left = len(to_do)
     evals_left = sum(r["state"] != "done" and r["eval_only"] for r in rows)
     eta = ""
@@ -342,7 +346,8 @@ def _bench_list(suite, rows: list[dict]) -> int:
         unseen = sorted({c.method for c in to_do} - {r["method"] for r in done})
         hours = sum(seconds) / CellCosts.of(done).cells_at_once / 3600
         eta = (f"; at the median time so far of each method's cells (this CPU's where it has some), about "
-               f"{hours:.1f} h to go for the {left} cells to train"
+               f"{hours:.1f} h to go for the {left} cell{'s' * (left != 1)} to train"
+               + (f" ({len(again)} of them again, for the policies that evaluations read)" if again else "")
                + (f" ({', '.join(unseen)}: none done yet, counted at the median of all)" if unseen else ""))
     if evals_left:
         evals = [expected_cell_seconds(done, r["spec"].method, machine, cell_data(suite, r["spec"])[1], True)
@@ -352,7 +357,7 @@ def _bench_list(suite, rows: list[dict]) -> int:
             f" (about {f'{total / 60:.0f} min' if total >= 90 else f'{total:.0f} s'} more at their median time)"
         eta += f", and {evals_left} evaluation-only cell{'s' * (evals_left != 1)}{priced}"
     print(f"suite {suite.name}: {len(done)} of {len(rows)} cells done{eta}")
-    to_train = [cell_config(suite, r["spec"]) for r in rows if r["state"] != "done" and not r["eval_only"]]
+    to_train = [cell_config(suite, c) for c in to_do]
     if warning := bf16_emulation_warning(suite, to_train):
         print(warning + "; the estimate above is at the speed of the machines that ran the cells done")
     return 0
