@@ -384,7 +384,8 @@ def test_a_sampling_step_is_set_against_the_policy_it_evaluated_when_its_source_
     text = axis_section(axis, records, tmp_path)
     # the default column holds the policies evaluated (0.20 and 0.40), not seed 0's file (0.30)
     assert "| a | 0.35±0.25 (n=2) | 0.30±0.10 (n=2) |" in text
-    assert any("(1 of the 2 policies evaluated) the one trained again stands in: a BridgePolicy seed 0 0.20 (its file 0.30)." in line for line in text)
+    said = "(1 of the 2 policies evaluated) the one trained again stands in: a BridgePolicy seed 0 0.20 (its file 0.30)"
+    assert any(said in line for line in text)
     # pooled over the seeds: (0.10 + 0.60) - (0.20 + 0.40), not - (0.30 + 0.40), which is 0
     assert next(line for line in text if line.startswith("| 1 | ")).startswith("| 1 | +0.05 [")
     assert as_evaluated(get_axis("heads"), records) == (records, [])  # an axis that trains has nothing to stand in
