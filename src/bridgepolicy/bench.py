@@ -772,13 +772,13 @@ def expected_cell_seconds(records: list[dict[str, Any]], method: str, machine: d
     An evaluation-only cell (``eval_only``) costs one evaluation, minutes where a training cell costs tens of
     them: it is priced likewise from the finished evaluation-only cells, else from the final evaluations of the
     cells that trained (its source is trained before it, and priced as a training cell)."""
+    whole = [r for r in records if ran_in_one_go(r)]
     if eval_only:
-        evals = [r for r in records if r.get("evaluates")]
-        trained = [{**r, "cell_seconds": r["final_eval_seconds"]} for r in records
-                   if ran_in_one_go(r) and r.get("final_eval_seconds")]
-        found = _nearest_median(evals, method, machine, n_points)
-        return found if found is not None else _nearest_median(trained, method, machine, n_points)
-    return _nearest_median([r for r in records if ran_in_one_go(r)], method, machine, n_points)
+        found = _nearest_median([r for r in records if r.get("evaluates")], method, machine, n_points)
+        if found is not None:
+            return found
+        whole = [{**r, "cell_seconds": r["final_eval_seconds"]} for r in whole if r.get("final_eval_seconds")]
+    return _nearest_median(whole, method, machine, n_points)
 
 
 def _nearest_median(records: list[dict[str, Any]], method: str, machine: dict[str, Any],
